@@ -1,0 +1,147 @@
+//! Validated 2D-3D correspondences laid out for the solvers.
+//!
+//! Built once per query: observations are undistorted into the ideal pinhole camera with the same intrinsics,
+//! so that every solver and score measures reprojection error in pixels with `u = fx X/Z + cx`.
+
+use nalgebra::{Matrix3, Vector2, Vector3};
+
+use super::rng::Rng;
+use super::{Camera, CameraFromWorld, GeometryError};
+
+/// Correspondences between undistorted image observations and scene points.
+#[derive(Debug, Clone)]
+pub struct Correspondences {
+    pub(crate) points_world: Vec<Vector3<f64>>,
+    /// Undistorted pixel minus principal point, `(u - cx, v - cy)`.
+    pub(crate) centred_pixels: Vec<Vector2<f64>>,
+    /// Unit bearing vectors in the camera frame.
+    pub(crate) bearings: Vec<Vector3<f64>>,
+    pub(crate) fx: f64,
+    pub(crate) fy: f64,
+}
+
+/// The correspondences in a fixed random order, one array per coordinate, for the RANSAC verification loop:
+/// the SPRT needs a random order, and contiguous arrays let the compiler vectorise the reprojection.
+#[derive(Debug, Clone)]
+pub(crate) struct ShuffledColumns {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    u: Vec<f64>,
+    v: Vec<f64>,
+    fx: f64,
+    fy: f64,
+}
+
+impl ShuffledColumns {
+    /// Shuffles with a Fisher-Yates permutation drawn from `seed`.
+    pub(crate) fn new(data: &Correspondences, seed: u64) -> Self {
+        let n = data.len();
+        let mut order: Vec<usize> = (0..n).collect();
+        let mut rng = Rng::seed_from_u64(seed);
+        for i in (1..n).rev() {
+            order.swap(i, rng.below(i + 1));
+        }
+        let column = |f: &dyn Fn(usize) -> f64| order.iter().map(|&i| f(i)).collect::<Vec<f64>>();
+        Self {
+            x: column(&|i| data.points_world[i].x),
+            y: column(&|i| data.points_world[i].y),
+            z: column(&|i| data.points_world[i].z),
+            u: column(&|i| data.centred_pixels[i].x),
+            v: column(&|i| data.centred_pixels[i].y),
+            fx: data.fx,
+            fy: data.fy,
+        }
+    }
+
+    /// Squared reprojection errors (px^2) of positions `start..start + out.len()`; infinite behind the camera.
+    #[inline]
+    pub(crate) fn residuals_sq(
+        &self,
+        rotation: &Matrix3<f64>,
+        translation: &Vector3<f64>,
+        start: usize,
+        out: &mut [f64],
+    ) {
+        let end = start + out.len();
+        let (x, y, z) = (&self.x[start..end], &self.y[start..end], &self.z[start..end]);
+        let (u, v) = (&self.u[start..end], &self.v[start..end]);
+        let r = rotation;
+        let t = translation;
+        for k in 0..out.len() {
+            let px = r[(0, 0)] * x[k] + r[(0, 1)] * y[k] + r[(0, 2)] * z[k] + t.x;
+            let py = r[(1, 0)] * x[k] + r[(1, 1)] * y[k] + r[(1, 2)] * z[k] + t.y;
+            let pz = r[(2, 0)] * x[k] + r[(2, 1)] * y[k] + r[(2, 2)] * z[k] + t.z;
+            let inv_z = 1.0 / pz;
+            let ex = self.fx * px * inv_z - u[k];
+            let ey = self.fy * py * inv_z - v[k];
+            let r2 = ex * ex + ey * ey;
+            out[k] = if pz > 0.0 { r2 } else { f64::INFINITY };
+        }
+    }
+}
+
+impl Correspondences {
+    /// Checks lengths and finiteness, undistorts the observations and computes bearings.
+    /// An observation that cannot be undistorted (far outside the lens model's range) is an error too.
+    pub fn new(
+        camera: &Camera,
+        pixels: &[Vector2<f64>],
+        points_world: &[Vector3<f64>],
+    ) -> Result<Self, GeometryError> {
+        if pixels.len() != points_world.len() {
+            return Err(GeometryError::LengthMismatch { pixels: pixels.len(), points: points_world.len() });
+        }
+        let mut centred_pixels = Vec::with_capacity(pixels.len());
+        let mut bearings = Vec::with_capacity(pixels.len());
+        for (index, (pixel, point)) in pixels.iter().zip(points_world).enumerate() {
+            if !pixel.iter().chain(point.iter()).all(|v| v.is_finite()) {
+                return Err(GeometryError::NonFinite { index });
+            }
+            let undistorted = camera.undistort_pixel(pixel).ok_or(GeometryError::NonFinite { index })?;
+            let centred = Vector2::new(undistorted.x - camera.cx(), undistorted.y - camera.cy());
+            centred_pixels.push(centred);
+            bearings.push(Vector3::new(centred.x / camera.fx(), centred.y / camera.fy(), 1.0).normalize());
+        }
+        Ok(Self {
+            points_world: points_world.to_vec(),
+            centred_pixels,
+            bearings,
+            fx: camera.fx(),
+            fy: camera.fy(),
+        })
+    }
+
+    /// Number of correspondences.
+    pub fn len(&self) -> usize {
+        self.points_world.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.points_world.is_empty()
+    }
+
+    /// Number of correspondences that `camera_from_world` reprojects within `threshold_px`, in front of the camera.
+    pub fn count_inliers(&self, camera_from_world: &CameraFromWorld, threshold_px: f64) -> usize {
+        let (rotation, translation) =
+            (camera_from_world.rotation().matrix(), camera_from_world.translation());
+        let threshold_sq = threshold_px * threshold_px;
+        (0..self.len()).filter(|&i| self.residual_sq(rotation, &translation, i) < threshold_sq).count()
+    }
+
+    /// Squared reprojection error (px^2) of correspondence `i` under `x_cam = R X + t`; infinite when the point
+    /// is not in front of the camera (cheirality).
+    #[inline(always)]
+    pub(crate) fn residual_sq(&self, rotation: &Matrix3<f64>, translation: &Vector3<f64>, i: usize) -> f64 {
+        let p = rotation * self.points_world[i] + translation;
+        if !(p.z > 0.0) {
+            return f64::INFINITY;
+        }
+        let inv_z = 1.0 / p.z;
+        let c = self.centred_pixels[i];
+        let ex = self.fx * p.x * inv_z - c.x;
+        let ey = self.fy * p.y * inv_z - c.y;
+        ex * ex + ey * ey
+    }
+}
