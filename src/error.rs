@@ -38,6 +38,7 @@ impl Error {
             Error::Geometry(GeometryError::InvalidIntrinsics(_)) => "invalid_intrinsics",
             Error::Geometry(GeometryError::LengthMismatch { .. }) => "correspondence_length_mismatch",
             Error::Geometry(GeometryError::NonFinite { .. }) => "non_finite_correspondence",
+            Error::Geometry(GeometryError::Undistortion { .. }) => "undistortion_failed",
             Error::Geometry(GeometryError::InvalidRotation(_)) => "invalid_rotation",
             Error::Geometry(GeometryError::InvalidOptions(_)) => "invalid_solver_options",
             Error::Io { .. } => "io_error",

@@ -102,6 +102,18 @@ fn a_missing_manifest_or_a_broken_case_is_a_clear_error() {
     let message = String::from_utf8_lossy(&broken.stderr);
     assert!(message.contains("broken.json"), "{message}");
 
+    let bad_threshold = Command::new(env!("CARGO_BIN_EXE_ascore"))
+        .args(["bench", "pnp", "--cases"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(dir.join("out.jsonl"))
+        .args(["--threshold-px", "0"])
+        .output()
+        .expect("run ascore");
+    assert!(!bad_threshold.status.success());
+    let message = String::from_utf8_lossy(&bad_threshold.stderr);
+    assert!(message.contains("error[invalid_solver_options]"), "{message}");
+
     let unknown = Command::new(env!("CARGO_BIN_EXE_ascore"))
         .args(["bench", "pnp", "--cases", ".", "--out", "x.jsonl", "--methods", "opencv"])
         .output()

@@ -45,9 +45,10 @@ proptest! {
 proptest! {
     #![proptest_config(config(48))]
 
-    /// Noise-free, all inliers: exact to 1e-9 whatever the camera and point count.
+    /// Noise-free, all inliers: exact to 1e-9 whatever the camera and point count (from the 12 inliers a pose
+    /// needs by default).
     #[test]
-    fn noise_free_recovery_is_exact(seed in any::<u64>(), n in 6usize..800, focal in 300.0f64..3000.0) {
+    fn noise_free_recovery_is_exact(seed in any::<u64>(), n in 12usize..800, focal in 300.0f64..3000.0) {
         let camera = Camera::pinhole(focal, focal * 1.01, 320.0, 240.0).expect("valid");
         let s = scene(seed, camera, (640.0, 480.0), n, 1.0, 0.0);
         let outcome = estimate_absolute_pose(&s.camera, &s.pixels, &s.points_world, &AbsolutePoseOptions::default())

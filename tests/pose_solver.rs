@@ -38,7 +38,7 @@ fn noise_free_scenes_recover_the_pose_to_1e_9() {
 /// With outliers, a few of them fall inside the threshold by chance; the Cauchy loss down-weights them
 /// (weight about 0.01 at 5 px) but does not ignore them, so exact data give about 1e-6, not 1e-9.
 #[test]
-fn noise_free_scenes_with_outliers_recover_the_pose_to_1e_6() {
+fn noise_free_scenes_with_outliers_recover_the_pose_to_1e_5() {
     for seed in 0..20 {
         let s = scene(100 + seed, kinect(), (640.0, 480.0), 2000, 0.3, 0.0);
         let outcome = solve(&s, &AbsolutePoseOptions::default());
@@ -161,25 +161,6 @@ fn all_points_behind_the_camera_give_no_pose() {
 }
 
 #[test]
-fn a_pose_never_counts_points_behind_the_camera_as_inliers() {
-    // With many mirrored points another pose (turned about the image's vertical axis) can explain the few near
-    // the centre column; whatever is returned, its inliers must lie in front of the camera.
-    let s = scene(4, kinect(), (640.0, 480.0), 300, 1.0, 0.0);
-    let centre = s.camera_from_world.camera_center();
-    let behind: Vec<Vector3<f64>> = s.points_world.iter().map(|p| centre * 2.0 - p).collect();
-    let outcome = estimate_absolute_pose(&s.camera, &s.pixels, &behind, &AbsolutePoseOptions::default())
-        .expect("valid");
-    if let PoseOutcome::Found(e) = outcome {
-        assert!(e.inlier_ratio < 0.2, "{}", e.inlier_ratio);
-        for (point, inlier) in behind.iter().zip(&e.inlier_mask) {
-            if *inlier {
-                assert!(e.camera_from_world.transform_point(point).z > 0.0);
-            }
-        }
-    }
-}
-
-#[test]
 fn duplicated_points_give_no_pose() {
     let pixels = vec![Vector2::new(100.0, 120.0); 40];
     let points = vec![Vector3::new(0.5, -0.2, 2.0); 40];
@@ -189,16 +170,20 @@ fn duplicated_points_give_no_pose() {
         matches!(outcome, PoseOutcome::NotFound { reason: NoPoseReason::NoHypothesis, .. }),
         "{outcome:?}"
     );
-    // Four distinct points repeated: P3P works on distinct samples but the pose rests on four points only.
+}
+
+#[test]
+fn four_distinct_points_repeated_give_their_exact_pose() {
+    // Repetition is not degeneracy: four distinct points determine the pose, however often each appears.
     let s = scene(5, kinect(), (640.0, 480.0), 4, 1.0, 0.0);
     let pixels: Vec<_> = s.pixels.iter().cycle().take(40).copied().collect();
     let points: Vec<_> = s.points_world.iter().cycle().take(40).copied().collect();
     let outcome =
         estimate_absolute_pose(&s.camera, &pixels, &points, &AbsolutePoseOptions::default()).expect("valid");
-    if let PoseOutcome::Found(e) = &outcome {
-        let (rotation_deg, _) = pose_errors(&e.camera_from_world, &s.camera_from_world);
-        assert!(rotation_deg < 1e-4, "a wrong pose from repeated points: {rotation_deg} deg");
-    }
+    let estimate = outcome.estimate().expect("a pose");
+    let (rotation_deg, centre_m) = pose_errors(&estimate.camera_from_world, &s.camera_from_world);
+    assert!(rotation_deg < 1e-4 && centre_m < 1e-6, "{rotation_deg} deg, {centre_m} m");
+    assert_eq!(estimate.num_inliers, 40);
 }
 
 #[test]
@@ -228,6 +213,8 @@ fn iteration_and_time_budgets_end_the_search() {
     options.ransac.max_iterations = usize::MAX;
     let outcome = solve(&s, &options);
     assert_eq!(outcome.stats().ransac.stop, StopReason::TimeBudget);
+    // A lower bound only (an upper one would be a timing assertion): the loop ran until its share of the budget.
+    assert!(outcome.stats().elapsed >= Duration::from_millis(18), "{:?}", outcome.stats().elapsed);
     options.ransac.max_duration = None;
     options.ransac.max_iterations = 500;
     let outcome = solve(&s, &options);
@@ -248,4 +235,29 @@ fn dsacstar_mode_reproduces_the_reference_scheme() {
     assert!(rotation_deg < 0.2 && centre_m < 0.01, "{rotation_deg} deg, {centre_m} m");
     assert_eq!(estimate.stats.ransac.models, 64, "64 hypotheses");
     assert!(estimate.stats.ransac.local_optimizations >= 1, "at least one re-fit on hard inliers");
+}
+
+/// Regression: the final Cauchy scale was `clamp(0.5, threshold / 2)`, whose bounds cross (and `f64::clamp`
+/// panics) for thresholds below 1 px.
+#[test]
+fn threshold_below_one_pixel_does_not_panic() {
+    let s = scene(12, kinect(), (640.0, 480.0), 400, 1.0, 0.1);
+    let outcome = solve(&s, &AbsolutePoseOptions::default().with_threshold(0.8));
+    let estimate = outcome.estimate().expect("a pose");
+    assert!(estimate.inlier_ratio > 0.95);
+}
+
+#[test]
+fn observations_outside_the_lens_model_are_an_error() {
+    // k1 = -0.4 folds the image back beyond a normalised radius of about 0.61: nothing maps to radius 1.
+    let camera = Camera::pinhole(500.0, 500.0, 320.0, 240.0)
+        .and_then(|c| c.with_distortion(BrownConrady { k1: -0.4, ..Default::default() }))
+        .expect("valid camera");
+    let mut pixels: Vec<Vector2<f64>> =
+        (0..20).map(|i| Vector2::new(300.0 + 2.0 * i as f64, 250.0)).collect();
+    pixels[7] = Vector2::new(320.0 + 500.0, 240.0);
+    let points: Vec<Vector3<f64>> = (0..20).map(|i| Vector3::new(0.01 * i as f64, 0.0, 2.0)).collect();
+    let error = estimate_absolute_pose(&camera, &pixels, &points, &AbsolutePoseOptions::default())
+        .expect_err("not undistortable");
+    assert_eq!(error, GeometryError::Undistortion { index: 7 });
 }

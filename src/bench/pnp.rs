@@ -3,7 +3,9 @@
 //! Writes one JSON line per solve in the row schema of `shared/bench/pnp/tables.py`:
 //! `{"id", "set", "ratio", "method", "time_ms", "ok", "rot_deg", "trans_cm", "num_inliers", "iterations"}`,
 //! where `time_ms` is the wall time of [`estimate_absolute_pose`] alone (case loading excluded, single thread),
-//! `rot_deg` the angle of `R_est^T R_gt` and `trans_cm` the distance between the camera centres.
+//! `rot_deg` the angle of `R_est^T R_gt` and `trans_cm` the distance between the camera centres; and, for
+//! diagnosis, `stop`, `local_optimizations`, `refinement_iterations`, the estimated pose (`rotation_wxyz`,
+//! `translation`) or the `reason` there is none. `tables.py` ignores the extra fields.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -226,6 +228,14 @@ pub fn run(config: &PnpBenchConfig) -> Result<usize, Error> {
     options.ransac.seed = config.seed;
     if let Some(budget) = config.time_budget {
         options.ransac.max_duration = Some(budget);
+    }
+    options.validate()?;
+    if config.methods.contains(&BenchMethod::DsacStar) {
+        let dsac = AbsolutePoseOptions {
+            method: PoseMethod::DsacStar(DsacStarOptions::default()),
+            ..options.clone()
+        };
+        dsac.validate()?;
     }
     let io_out = |e| Error::io(&config.out, e);
     let out = File::create(&config.out).map_err(io_out)?;

@@ -65,9 +65,9 @@ pub struct AbsolutePoseOptions {
     /// Robust loop options; `ransac.threshold` is the inlier threshold in pixels (default 10 px, the DSAC*/ACE
     /// convention for scene coordinate regression), `ransac.max_duration` the time budget of the whole solve.
     pub ransac: RansacOptions,
-    /// Refinement run as local optimisation on each hypothesis that beats the best so far, in stages whose
-    /// loss is the reprojection error truncated at 3x, 1.5x and 1x the inlier threshold (the `loss` field is
-    /// replaced by these). Default: at most 5 iterations per stage, relative tolerances 1e-6.
+    /// Refinement run as local optimisation on each hypothesis that beats the best so far, in four stages whose
+    /// loss is the reprojection error truncated at 3x, 1.5x, 1x and again 1x the inlier threshold (the `loss`
+    /// field is ignored). Default: at most 5 iterations per stage, relative tolerances 1e-6.
     pub local_refinement: RefineOptions,
     /// Refinement of the winner on its inliers. Default: Cauchy loss, 25 iterations; its scale is replaced by
     /// the noise-adapted one below when that is set.
@@ -107,16 +107,14 @@ impl Default for AbsolutePoseOptions {
 }
 
 impl AbsolutePoseOptions {
-    /// Default options with another inlier threshold (px), applied to scoring and local refinement alike.
+    /// The same options with another inlier threshold (px); local optimisation bands scale with it.
     pub fn with_threshold(mut self, threshold_px: f64) -> Self {
         self.ransac.threshold = threshold_px;
-        if let RobustLoss::Truncated { threshold_px: t } = &mut self.local_refinement.loss {
-            *t = threshold_px;
-        }
         self
     }
 
-    fn validate(&self) -> Result<(), GeometryError> {
+    /// Checks every option against its documented range.
+    pub fn validate(&self) -> Result<(), GeometryError> {
         let r = &self.ransac;
         let bad = |what: String| Err(GeometryError::InvalidOptions(what));
         if !(r.threshold.is_finite() && r.threshold > 0.0) {
@@ -128,14 +126,26 @@ impl AbsolutePoseOptions {
         if r.max_iterations == 0 {
             return bad("max_iterations must be at least 1".into());
         }
-        for (name, loss) in [("local", self.local_refinement.loss), ("final", self.final_refinement.loss)] {
-            let scale = match loss {
+        if let Some(sprt) = r.sprt {
+            let fraction = |v: f64| v > 0.0 && v < 1.0;
+            if !(fraction(sprt.initial_delta)
+                && fraction(sprt.initial_epsilon)
+                && sprt.model_cost.is_finite()
+                && sprt.model_cost > 0.0
+                && sprt.models_per_sample.is_finite()
+                && sprt.models_per_sample > 0.0)
+            {
+                return bad(format!("invalid SPRT options {sprt:?}"));
+            }
+        }
+        {
+            let scale = match self.final_refinement.loss {
                 RobustLoss::Trivial => 1.0,
                 RobustLoss::Cauchy { scale_px } => scale_px,
                 RobustLoss::Truncated { threshold_px } => threshold_px,
             };
             if !(scale.is_finite() && scale > 0.0) {
-                return bad(format!("{name} refinement loss scale must be finite and positive, got {scale}"));
+                return bad(format!("final refinement loss scale must be finite and positive, got {scale}"));
             }
         }
         if let Some(m) = self.final_scale_noise_multiple
@@ -259,36 +269,40 @@ pub fn estimate_absolute_pose(
     Ok(estimate_prepared(&data, options, start))
 }
 
-/// [`estimate_absolute_pose`] on already validated correspondences; `start` is when the solve's clock started.
-pub fn estimate_prepared(
-    data: &Correspondences,
-    options: &AbsolutePoseOptions,
-    start: Instant,
-) -> PoseOutcome {
+/// Share of the time budget given to the sampling loop; the final refinement may use the rest.
+const SAMPLING_SHARE_OF_BUDGET: f64 = 0.9;
+
+/// [`estimate_absolute_pose`] on validated correspondences; `start` is when the solve's clock started.
+fn estimate_prepared(data: &Correspondences, options: &AbsolutePoseOptions, start: Instant) -> PoseOutcome {
     let deadline = options.ransac.max_duration.map(|d| start + d);
+    let sampling_deadline = options.ransac.max_duration.map(|d| start + d.mul_f64(SAMPLING_SHARE_OF_BUDGET));
     let n = data.len();
-    // The verification order is shuffled with a seed of its own, derived from the sampler's.
-    let shuffled = ShuffledColumns::new(data, options.ransac.seed ^ 0x5EED_0F0D_E5ED);
-    let estimator = AbsolutePoseEstimator { data, shuffled, local_refinement: options.local_refinement };
-    let (best, ransac_stats) = if n < MIN_CORRESPONDENCES {
-        (None, ransac::ransac(&estimator, &RansacOptions { max_iterations: 1, ..options.ransac.clone() }).1)
-    } else {
-        match options.method {
-            PoseMethod::LoRansac => ransac::ransac(&estimator, &options.ransac),
-            PoseMethod::DsacStar(d) => dsacstar(&estimator, &options.ransac, &d, deadline),
-        }
-    };
-    let mut stats = SolveStats { ransac: ransac_stats, refinement_iterations: 0, elapsed: Duration::ZERO };
     let not_found = |reason, mut stats: SolveStats| {
         stats.elapsed = start.elapsed();
         PoseOutcome::NotFound { reason, stats }
     };
     if n < MIN_CORRESPONDENCES {
+        let stats = SolveStats {
+            ransac: RansacStats::empty(StopReason::TooFewData),
+            refinement_iterations: 0,
+            elapsed: Duration::ZERO,
+        };
         return not_found(
             NoPoseReason::TooFewCorrespondences { available: n, required: MIN_CORRESPONDENCES },
             stats,
         );
     }
+    // The verification order is shuffled with a seed of its own, derived from the sampler's.
+    let shuffled = ShuffledColumns::new(data, options.ransac.seed ^ 0x5EED_0F0D_E5ED);
+    let estimator = AbsolutePoseEstimator { data, shuffled, local_refinement: options.local_refinement };
+    let (best, ransac_stats, refinement_iterations) = match options.method {
+        PoseMethod::LoRansac => {
+            let (best, stats) = ransac::ransac_until(&estimator, &options.ransac, sampling_deadline);
+            (best, stats, 0)
+        }
+        PoseMethod::DsacStar(d) => dsacstar(&estimator, &options.ransac, &d, sampling_deadline, deadline),
+    };
+    let mut stats = SolveStats { ransac: ransac_stats, refinement_iterations, elapsed: Duration::ZERO };
     let Some(mut camera_from_world) = best else {
         return not_found(NoPoseReason::NoHypothesis, stats);
     };
@@ -301,7 +315,8 @@ pub fn estimate_prepared(
                 (options.final_scale_noise_multiple, final_refinement.loss)
             {
                 let sigma = inlier_noise_px(data, &camera_from_world, &inliers);
-                let scale_px = (multiple * sigma).clamp(0.5, 0.5 * options.ransac.threshold);
+                // Not clamp(): its bounds cross for thresholds below 1 px, and then the threshold wins.
+                let scale_px = (multiple * sigma).max(0.5).min(0.5 * options.ransac.threshold);
                 final_refinement.loss = RobustLoss::Cauchy { scale_px };
             }
             let (refined, summary) =
@@ -309,8 +324,6 @@ pub fn estimate_prepared(
             camera_from_world = refined;
             stats.refinement_iterations = summary.iterations;
         }
-    } else {
-        stats.refinement_iterations = stats.ransac.local_optimizations;
     }
     let (rotation, translation) = (camera_from_world.rotation_matrix(), camera_from_world.translation());
     let mut inlier_mask = Vec::with_capacity(n);
@@ -417,8 +430,9 @@ impl Estimator for AbsolutePoseEstimator<'_> {
             if inliers.len() < MIN_CORRESPONDENCES {
                 break;
             }
-            // A narrower band holding as many correspondences as the last one selects the same set (the bands
-            // are nested): the fit would not change. At 100 % inliers this leaves one stage of four.
+            // A narrower band holding as many correspondences as the last one almost always selects the same set
+            // (the bands are nested; the pose moved only by the last fit): skip the fit. At 100 % inliers this
+            // leaves one stage of four.
             if inliers.len() == last_count {
                 continue;
             }
@@ -438,36 +452,29 @@ impl Estimator for AbsolutePoseEstimator<'_> {
 const LO_BAND_MULTIPLES: [f64; 4] = [3.0, 1.5, 1.0, 1.0];
 
 /// The DSAC*/ACE test-time RANSAC. `stats.iterations` counts 4-point samples, `models` hypotheses and
-/// `local_optimizations` refinement rounds.
+/// `local_optimizations` re-fitting rounds; the third value is the LM iterations of those rounds. Sampling stops
+/// at `sampling_deadline`, re-fitting at `deadline`.
 fn dsacstar(
     estimator: &AbsolutePoseEstimator<'_>,
     options: &RansacOptions,
     dsac: &DsacStarOptions,
+    sampling_deadline: Option<Instant>,
     deadline: Option<Instant>,
-) -> (Option<CameraFromWorld>, RansacStats) {
+) -> (Option<CameraFromWorld>, RansacStats, usize) {
     let start = Instant::now();
     let data = estimator.data;
     let n = data.len();
     let tau = options.threshold;
     let tau_sq = tau * tau;
     let mut rng = Rng::seed_from_u64(options.seed);
-    let mut stats = RansacStats {
-        iterations: 0,
-        models: 0,
-        sprt_rejections: 0,
-        local_optimizations: 0,
-        num_inliers: 0,
-        inlier_ratio: 0.0,
-        score: f64::INFINITY,
-        stop: StopReason::Confident,
-        elapsed: Duration::ZERO,
-    };
+    let mut stats = RansacStats::empty(StopReason::Confident);
     let mut hypotheses = Vec::with_capacity(dsac.hypotheses);
     let mut sample = [0usize; 4];
     let mut candidates = Vec::with_capacity(4);
     'hypotheses: for _ in 0..dsac.hypotheses {
+        let mut found = false;
         for _ in 0..dsac.max_tries_per_hypothesis {
-            if stats.iterations.is_multiple_of(64) && deadline.is_some_and(|d| Instant::now() >= d) {
+            if stats.iterations.is_multiple_of(64) && sampling_deadline.is_some_and(|d| Instant::now() >= d) {
                 stats.stop = StopReason::TimeBudget;
                 break 'hypotheses;
             }
@@ -480,8 +487,12 @@ fn dsacstar(
                 candidates.iter().find(|m| sample.iter().all(|&i| estimator.residual_sq(m, i) < tau_sq))
             {
                 hypotheses.push(*h);
+                found = true;
                 break;
             }
+        }
+        if !found {
+            stats.stop = StopReason::MaxIterations;
         }
     }
     stats.models = hypotheses.len();
@@ -494,13 +505,15 @@ fn dsacstar(
             })
             .sum()
     };
-    let Some(winner) = hypotheses.iter().max_by(|a, b| soft_score(a).total_cmp(&soft_score(b))) else {
+    let scores: Vec<f64> = hypotheses.iter().map(soft_score).collect();
+    let Some(winner) = (0..hypotheses.len()).max_by(|&a, &b| scores[a].total_cmp(&scores[b])) else {
         stats.elapsed = start.elapsed();
-        return (None, stats);
+        return (None, stats, 0);
     };
-    let mut pose = *winner;
+    let mut pose = hypotheses[winner];
     let mut inliers = inlier_indices(data, &pose, tau_sq);
     let mut best_count = MIN_CORRESPONDENCES;
+    let mut refinement_iterations = 0;
     let least_squares = RefineOptions { loss: RobustLoss::Trivial, ..RefineOptions::default() };
     for _ in 0..dsac.max_refinement_rounds {
         if inliers.len() <= best_count {
@@ -508,7 +521,9 @@ fn dsacstar(
         }
         best_count = inliers.len();
         stats.local_optimizations += 1;
-        pose = refine_pose(data, &inliers, pose, &least_squares, deadline).0;
+        let (refined, summary) = refine_pose(data, &inliers, pose, &least_squares, deadline);
+        pose = refined;
+        refinement_iterations += summary.iterations;
         inliers = inlier_indices(data, &pose, tau_sq);
     }
     let (score, num_inliers) = ransac::msac_score(estimator, &pose, tau_sq);
@@ -516,5 +531,5 @@ fn dsacstar(
     stats.num_inliers = num_inliers;
     stats.inlier_ratio = num_inliers as f64 / n as f64;
     stats.elapsed = start.elapsed();
-    (Some(pose), stats)
+    (Some(pose), stats, refinement_iterations)
 }

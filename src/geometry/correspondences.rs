@@ -98,7 +98,7 @@ impl Correspondences {
             if !pixel.iter().chain(point.iter()).all(|v| v.is_finite()) {
                 return Err(GeometryError::NonFinite { index });
             }
-            let undistorted = camera.undistort_pixel(pixel).ok_or(GeometryError::NonFinite { index })?;
+            let undistorted = camera.undistort_pixel(pixel).ok_or(GeometryError::Undistortion { index })?;
             let centred = Vector2::new(undistorted.x - camera.cx(), undistorted.y - camera.cy());
             centred_pixels.push(centred);
             bearings.push(Vector3::new(centred.x / camera.fx(), centred.y / camera.fy(), 1.0).normalize());

@@ -22,6 +22,12 @@ pub enum GeometryError {
         /// Index into the correspondence list.
         index: usize,
     },
+    /// Observation `index` lies where the lens model cannot be inverted (far outside its field of view).
+    #[error("observation {index} cannot be undistorted with the camera's lens model")]
+    Undistortion {
+        /// Index into the correspondence list.
+        index: usize,
+    },
     /// A rotation given from outside is not orthonormal with determinant +1, or not finite.
     #[error("invalid rotation: {0}")]
     InvalidRotation(String),

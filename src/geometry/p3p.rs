@@ -98,6 +98,11 @@ pub fn p3p(
             if !depths.iter().all(|&l| l > 0.0 && l.is_finite()) || out.len() - before >= 4 {
                 continue;
             }
+            // A root of a numerically degenerate factorisation may not satisfy the original equations even after
+            // polishing; it would give a matrix that is not a rotation.
+            if depth_residual(depths, [a12, a13, a23], [b12, b13, b23]) > 1e-9 * a12.max(a13).max(a23) {
+                continue;
+            }
             let p1 = y1 * depths[0];
             let e12 = p1 - y2 * depths[1];
             let e13 = p1 - y3 * depths[2];
@@ -114,8 +119,8 @@ pub fn p3p(
 
 /// A member `D0` of the pencil `D1 + g D2` (or `D2 + h D1`) with `det(D0) = 0`, at the largest real root of the
 /// cubic (parametrised so that its leading coefficient is the larger of `det D1`, `det D2`). Lambda Twist also
-/// takes a single root; the largest one found the true pose in every one of the 20 000 random configurations of
-/// the test below.
+/// takes a single root; with the largest one the true pose is among the solutions in all 20 000 random
+/// configurations of the test below.
 fn degenerate_pencil_member(d1: &Matrix3<f64>, d2: &Matrix3<f64>) -> Option<Matrix3<f64>> {
     // det(A + g B) = det A + g tr(adj(A) B) + g^2 tr(adj(B) A) + g^3 det B.
     let det1 = d1.determinant();
@@ -137,9 +142,10 @@ fn trace_of_product(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
     a.component_mul(&b.transpose()).sum()
 }
 
-/// For a symmetric rank-2 `d0 = s1 e1 e1^T + s2 e2 e2^T` with `|s1| >= |s2|`, returns `(e1, e2, sqrt(-s2/s1))`
-/// (the ratio is 0 when both eigenvalues have the same sign: the quadric is then a single plane pair that
-/// meets in a line, and `e1 . lambda = 0`).
+/// For a symmetric rank-2 `d0 = s1 e1 e1^T + s2 e2 e2^T` with `|s1| >= |s2|`, returns `(e1, e2, sqrt(-s2/s1))`.
+/// When both eigenvalues have the same sign the quadric is only the line `e1 . lambda = e2 . lambda = 0`; the
+/// ratio is then 0 and the plane `e1 . lambda = 0` containing it is used, candidates off the line being
+/// removed by the residual check in [`p3p`].
 fn plane_pair(d0: &Matrix3<f64>) -> Option<(Vector3<f64>, Vector3<f64>, f64)> {
     let trace = d0.trace();
     let minors = principal_minor_sum(d0);
@@ -194,6 +200,15 @@ fn adjugate(m: &Matrix3<f64>) -> Matrix3<f64> {
         -c(0, 2, 0, 1),
         c(0, 1, 0, 1),
     )
+}
+
+/// Largest absolute residual of the three depth equations.
+fn depth_residual(l: [f64; 3], a: [f64; 3], b: [f64; 3]) -> f64 {
+    let [l1, l2, l3] = l;
+    let r12 = l1 * l1 + l2 * l2 + b[0] * l1 * l2 - a[0];
+    let r13 = l1 * l1 + l3 * l3 + b[1] * l1 * l3 - a[1];
+    let r23 = l2 * l2 + l3 * l3 + b[2] * l2 * l3 - a[2];
+    r12.abs().max(r13.abs()).max(r23.abs())
 }
 
 /// Gauss-Newton on `l_i^2 + l_j^2 + b_ij l_i l_j = a_ij` (three equations, three unknowns).
@@ -341,7 +356,6 @@ mod tests {
         let mut rng = Rng::seed_from_u64(2018);
         let trials = 20_000;
         let mut found = 0;
-        let mut worst = 0.0f64;
         let mut errors = Vec::with_capacity(trials);
         let mut out = Vec::new();
         for _ in 0..trials {
@@ -354,13 +368,11 @@ mod tests {
             errors.push(best);
             if best < 1e-6 {
                 found += 1;
-                worst = worst.max(best);
             }
         }
         errors.sort_by(f64::total_cmp);
         let median = errors[trials / 2];
-        // Lambda Twist reports failures (no root within 1e-6) well below 1e-3 of random configurations.
-        assert!(found as f64 >= 0.9995 * trials as f64, "true pose found in {found} of {trials}");
+        assert_eq!(found, trials, "true pose (within 1e-6) among the roots");
         assert!(median < 1e-10, "median error {median:e}");
     }
 
@@ -368,12 +380,16 @@ mod tests {
     fn every_returned_solution_reprojects_the_sample_exactly() {
         let mut rng = Rng::seed_from_u64(7);
         let mut out = Vec::new();
+        let mut solutions = 0;
         for _ in 0..2000 {
             let truth = random_pose(&mut rng);
             let (bearings, points) = random_sample(&mut rng, &truth);
             out.clear();
-            p3p(&bearings, &points, &mut out);
+            solutions += p3p(&bearings, &points, &mut out);
             for solution in &out {
+                let r = solution.rotation_matrix();
+                assert!((r.transpose() * r - Matrix3::identity()).amax() < 1e-9, "not a rotation");
+                assert!((r.determinant() - 1.0).abs() < 1e-9);
                 for i in 0..3 {
                     let p = solution.transform_point(&points[i]);
                     assert!(p.z > 0.0);
@@ -381,6 +397,7 @@ mod tests {
                 }
             }
         }
+        assert!(solutions >= 2000, "{solutions} solutions in 2000 samples");
     }
 
     #[test]

@@ -5,7 +5,8 @@
 //! Matas, "Optimal Randomized RANSAC", PAMI 2008) so that bad hypotheses are rejected after a few dozen points,
 //! and each new best hypothesis is refined by the estimator's local optimisation. The loop stops when the
 //! probability of having missed an all-inlier sample falls below `1 - confidence`, or at the iteration or wall-time
-//! bound, whichever comes first. A given seed gives the same result unless the time bound ends the run.
+//! bound, whichever comes first. A given seed gives the same result unless the time bound cuts the run, or one
+//! of its local optimisations, short.
 
 use std::time::{Duration, Instant};
 
@@ -32,7 +33,7 @@ pub trait Estimator {
         }
     }
     /// Local optimisation of a promising model on the data whose squared residual is below `threshold_sq`.
-    /// Must not return a model that scores worse than its input.
+    /// The loop keeps the input when the result scores worse, so an optimisation may fail without harm.
     fn refine(&self, model: &Self::Model, threshold_sq: f64, deadline: Option<Instant>) -> Self::Model;
 }
 
@@ -78,7 +79,8 @@ pub struct SprtOptions {
     /// Initial probability that a datum is consistent with a bad model (`delta`), re-estimated from rejected
     /// models as the run goes. Default 0.01.
     pub initial_delta: f64,
-    /// Initial inlier ratio of a good model (`epsilon`), replaced by the best model's ratio once one is found.
+    /// Initial inlier ratio of a good model (`epsilon`), replaced once a hypothesis beats the best so far by that
+    /// hypothesis's own ratio before local optimisation (what the test sees of later hypotheses).
     /// Default 0.02: a hypothesis from an all-inlier but noisy sample explains far fewer points than the final
     /// pose, and a test designed for a higher ratio rejected nearly all of them at 5 % inliers (measured: no
     /// pose in 2 of 10 dense cases with 0.1).
@@ -190,17 +192,24 @@ impl Sprt {
         self.threshold = a;
     }
 
-    fn record_rejection(&mut self, tested: usize, consistent: usize) {
+    /// Records a rejected model; returns whether the test was redesigned (delta moved by more than 10 %).
+    fn record_rejection(&mut self, tested: usize, consistent: usize) -> bool {
         self.rejected_tested += tested as f64;
         self.rejected_consistent += consistent as f64;
-        // Re-estimate delta once enough evidence exists and it moved by more than 10 %.
         if self.rejected_tested >= 1000.0 {
             let estimate = (self.rejected_consistent / self.rejected_tested).clamp(1e-4, 0.5);
             if (estimate - self.delta).abs() > 0.1 * self.delta {
                 self.delta = estimate;
                 self.update();
+                return true;
             }
         }
+        false
+    }
+
+    /// Probability that a good model passes the test (Wald: at least `1 - 1/A`).
+    fn acceptance(&self) -> f64 {
+        1.0 - 1.0 / self.threshold
     }
 
     fn set_epsilon(&mut self, epsilon: f64) {
@@ -291,22 +300,39 @@ fn required_iterations(confidence: f64, w: f64, m: usize, p_accept: f64) -> usiz
     if k.is_finite() { k.ceil().max(1.0) as usize } else { usize::MAX }
 }
 
-/// Runs LO-RANSAC. Returns the best model (if any model was ever scored) and the run's statistics.
+impl RansacStats {
+    /// Statistics of a run that drew nothing yet, ending for `stop`.
+    pub fn empty(stop: StopReason) -> Self {
+        Self {
+            iterations: 0,
+            models: 0,
+            sprt_rejections: 0,
+            local_optimizations: 0,
+            num_inliers: 0,
+            inlier_ratio: 0.0,
+            score: f64::INFINITY,
+            stop,
+            elapsed: Duration::ZERO,
+        }
+    }
+}
+
+/// Runs LO-RANSAC with the time bound `options.max_duration` from now. Returns the best model (if any model
+/// was ever scored) and the run's statistics.
 pub fn ransac<E: Estimator>(estimator: &E, options: &RansacOptions) -> (Option<E::Model>, RansacStats) {
+    ransac_until(estimator, options, options.max_duration.map(|d| Instant::now() + d))
+}
+
+/// [`ransac`] with an explicit deadline in place of `options.max_duration`, for callers that share one time
+/// budget between this loop and later work.
+pub fn ransac_until<E: Estimator>(
+    estimator: &E,
+    options: &RansacOptions,
+    deadline: Option<Instant>,
+) -> (Option<E::Model>, RansacStats) {
     let start = Instant::now();
-    let deadline = options.max_duration.map(|d| start + d);
     let n = estimator.num_data();
-    let mut stats = RansacStats {
-        iterations: 0,
-        models: 0,
-        sprt_rejections: 0,
-        local_optimizations: 0,
-        num_inliers: 0,
-        inlier_ratio: 0.0,
-        score: f64::INFINITY,
-        stop: StopReason::TooFewData,
-        elapsed: Duration::ZERO,
-    };
+    let mut stats = RansacStats::empty(StopReason::TooFewData);
     if n < E::SAMPLE_SIZE || E::SAMPLE_SIZE == 0 {
         stats.elapsed = start.elapsed();
         return (None, stats);
@@ -339,8 +365,14 @@ pub fn ransac<E: Estimator>(estimator: &E, options: &RansacOptions) -> (Option<E
                 Verdict::Rejected { tested, consistent, by_sprt } => {
                     if by_sprt {
                         stats.sprt_rejections += 1;
-                        if let Some(s) = sprt.as_mut() {
-                            s.record_rejection(tested, consistent);
+                        if let Some(s) = sprt.as_mut()
+                            && s.record_rejection(tested, consistent)
+                            && best.is_some()
+                        {
+                            // A new threshold changes the share of good models the test keeps.
+                            let w = best_inliers as f64 / n as f64;
+                            needed =
+                                required_iterations(options.confidence, w, E::SAMPLE_SIZE, s.acceptance());
                         }
                     }
                 }
@@ -367,6 +399,7 @@ pub fn ransac<E: Estimator>(estimator: &E, options: &RansacOptions) -> (Option<E
                     if let Some(s) = sprt.as_mut() {
                         s.set_epsilon(inliers as f64 / n as f64);
                     }
+                    let p_accept = sprt.as_ref().map_or(1.0, Sprt::acceptance);
                     if candidate_score >= best_score {
                         continue;
                     }
@@ -374,7 +407,6 @@ pub fn ransac<E: Estimator>(estimator: &E, options: &RansacOptions) -> (Option<E
                     best_score = candidate_score;
                     best_inliers = candidate_inliers;
                     let w = best_inliers as f64 / n as f64;
-                    let p_accept = sprt.as_ref().map_or(1.0, |s| 1.0 - 1.0 / s.threshold);
                     needed = required_iterations(options.confidence, w, E::SAMPLE_SIZE, p_accept);
                 }
             }
@@ -493,6 +525,7 @@ mod tests {
         };
         let (_, stats) = ransac(&data, &options);
         assert_eq!(stats.stop, StopReason::TimeBudget);
+        assert!(stats.elapsed >= Duration::from_millis(30), "{:?}", stats.elapsed);
     }
 
     #[test]

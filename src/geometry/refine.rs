@@ -85,6 +85,9 @@ pub struct RefineSummary {
     pub final_cost: f64,
 }
 
+/// Damping beyond which no step can lower the cost any more: the iteration has converged or stalled.
+const MAX_DAMPING: f64 = 1e8;
+
 /// Minimises `sum_i rho(|pi(R X_i + t) - u_i|^2)` over the correspondences `indices` starting from
 /// `camera_from_world`. Points behind the camera are left out of each step. Never returns a pose with a higher
 /// cost than the initial one. `deadline`, if set, stops the iteration early.
@@ -115,6 +118,9 @@ pub fn refine_pose(
         }
         let Some(step) = damped.cholesky().map(|c| c.solve(&(-gradient))) else {
             damping *= 10.0;
+            if damping > MAX_DAMPING {
+                break;
+            }
             continue;
         };
         let omega = Vector3::new(step[0], step[1], step[2]);
@@ -134,7 +140,7 @@ pub fn refine_pose(
             (hessian, gradient) = normal_equations(data, indices, &rotation, &translation, &options.loss);
         } else {
             damping *= 10.0;
-            if damping > 1e8 {
+            if damping > MAX_DAMPING {
                 break;
             }
         }
