@@ -51,14 +51,16 @@ impl BrownConrady {
     }
 
     /// Inverts [`Self::distort`] by Newton's method from the distorted point (at most 20 steps,
-    /// stops at 1e-14 in normalised units). Returns `None` if the iteration does not converge,
-    /// which happens only far outside the model's valid field of view.
+    /// stops at 1e-14 in normalised units). Returns `None` outside the model's valid field of view: when the
+    /// iteration does not converge, or converges where the distortion map folds over (Jacobian determinant not
+    /// positive) or flips through the centre (radial factor not positive, e.g. the mirrored root of a strongly
+    /// negative `k1`).
     pub fn undistort(&self, distorted: Vector2<f64>) -> Option<Vector2<f64>> {
         let mut xy = distorted;
         for _ in 0..20 {
             let residual = self.distort(xy) - distorted;
             if residual.norm_squared() < 1e-28 {
-                return Some(xy);
+                return self.is_unfolded_at(xy).then_some(xy);
             }
             let step = self.distort_jacobian(xy).try_inverse()? * residual;
             xy -= step;
@@ -66,7 +68,15 @@ impl BrownConrady {
                 return None;
             }
         }
-        ((self.distort(xy) - distorted).norm() < 1e-9).then_some(xy)
+        ((self.distort(xy) - distorted).norm() < 1e-9 && self.is_unfolded_at(xy)).then_some(xy)
+    }
+
+    /// Whether the model is one-to-one around `xy`: the radial factor is positive (no flip through the
+    /// centre) and the Jacobian determinant is positive (no fold).
+    fn is_unfolded_at(&self, xy: Vector2<f64>) -> bool {
+        let r2 = xy.norm_squared();
+        let radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3));
+        radial > 0.0 && self.distort_jacobian(xy).determinant() > 0.0
     }
 }
 
