@@ -441,10 +441,24 @@ impl Estimator for AbsolutePoseEstimator<'_> {
                 loss: RobustLoss::Truncated { threshold_px: band_px },
                 ..self.local_refinement
             };
-            pose = refine_pose(self.data, &inliers, pose, &options, deadline).0;
+            pose =
+                refine_pose(self.data, &evenly_spaced(&inliers, LO_MAX_POINTS), pose, &options, deadline).0;
         }
         pose
     }
+}
+
+/// Local optimisation fits at most this many of the band's correspondences (evenly spaced through them): it
+/// only has to find the inlier set, and the final refinement uses all inliers. This made local optimisation
+/// on 19 200 correspondences about 5x cheaper; 2 048 points already pin the pose to well under a pixel.
+const LO_MAX_POINTS: usize = 2048;
+
+/// At most `max` of `indices`, evenly spaced (deterministic; the order of the data is arbitrary).
+fn evenly_spaced(indices: &[usize], max: usize) -> Vec<usize> {
+    if indices.len() <= max {
+        return indices.to_vec();
+    }
+    (0..max).map(|k| indices[k * indices.len() / max]).collect()
 }
 
 /// Bands of the local optimisation stages, in multiples of the inlier threshold. The second stage at the

@@ -25,8 +25,9 @@ pub trait Estimator {
     /// Squared residual of datum `index` under `model`; `f64::INFINITY` marks a datum the model cannot explain.
     fn residual_sq(&self, model: &Self::Model, index: usize) -> f64;
     /// Squared residuals of the data at positions `start..start + out.len()` of the verification order, which
-    /// the SPRT needs to be random. The default visits the data in index order (for data stored in random
-    /// order); an estimator may keep a shuffled copy laid out for vectorised evaluation instead.
+    /// the SPRT needs to be random (each hypothesis is verified from its own random position on, wrapping
+    /// around). The default visits the data in index order (for data stored in random order); an estimator may
+    /// keep a shuffled copy laid out for vectorised evaluation instead.
     fn verification_residuals_sq(&self, model: &Self::Model, start: usize, out: &mut [f64]) {
         for (k, r2) in out.iter_mut().enumerate() {
             *r2 = self.residual_sq(model, start + k);
@@ -227,47 +228,73 @@ enum Verdict {
 /// still stops within a few points of its decision.
 const VERIFICATION_BLOCK: usize = 16;
 
-/// MSAC score of `model` in verification order, stopping early when the SPRT rejects it or its partial score
-/// exceeds `best_score`.
+/// MSAC score of `model` in verification order starting at position `offset` (and wrapping around), stopping
+/// early when the SPRT rejects it or its partial score exceeds `best_score`.
+///
+/// Each hypothesis starts at its own random offset: with one fixed order for all, an unlucky prefix (a stretch
+/// with few inliers) made the SPRT reject every good hypothesis of a run, not a share `1/A` of them (measured:
+/// no pose in 100 000 samples on a narrow-field case with 10 % inliers).
 fn verify<E: Estimator>(
     estimator: &E,
     model: &E::Model,
     threshold_sq: f64,
     best_score: f64,
     sprt: Option<&Sprt>,
+    offset: usize,
 ) -> Verdict {
     let n = estimator.num_data();
     let mut score = 0.0;
     let mut inliers = 0usize;
+    let mut tested = 0usize;
     let mut likelihood_ratio = 1.0;
     let (cf, inf, a) = match sprt {
         Some(s) => (s.consistent_factor, s.inconsistent_factor, s.threshold),
         None => (1.0, 1.0, f64::INFINITY),
     };
     let mut block = [0.0f64; VERIFICATION_BLOCK];
-    let mut start = 0;
-    while start < n {
-        let len = VERIFICATION_BLOCK.min(n - start);
-        estimator.verification_residuals_sq(model, start, &mut block[..len]);
-        for (k, &r2) in block[..len].iter().enumerate() {
-            if r2 < threshold_sq {
-                inliers += 1;
-                score += r2;
-                likelihood_ratio *= cf;
-            } else {
-                score += threshold_sq;
-                likelihood_ratio *= inf;
-                if likelihood_ratio > a {
-                    return Verdict::Rejected { tested: start + k + 1, consistent: inliers, by_sprt: true };
-                }
-                if score >= best_score {
-                    return Verdict::Rejected { tested: start + k + 1, consistent: inliers, by_sprt: false };
+    for (from, to) in [(offset, n), (0, offset)] {
+        let mut start = from;
+        while start < to {
+            let len = VERIFICATION_BLOCK.min(to - start);
+            estimator.verification_residuals_sq(model, start, &mut block[..len]);
+            for &r2 in &block[..len] {
+                tested += 1;
+                if r2 < threshold_sq {
+                    inliers += 1;
+                    score += r2;
+                    likelihood_ratio *= cf;
+                } else {
+                    score += threshold_sq;
+                    likelihood_ratio *= inf;
+                    if likelihood_ratio > a {
+                        return Verdict::Rejected { tested, consistent: inliers, by_sprt: true };
+                    }
+                    if score >= best_score {
+                        return Verdict::Rejected { tested, consistent: inliers, by_sprt: false };
+                    }
                 }
             }
+            start += len;
         }
-        start += len;
     }
     Verdict::Scored { score, inliers }
+}
+
+/// Share of a hypothesis's inliers that must be inliers of the best model for both to count as one basin.
+const SAME_BASIN_SHARE: f64 = 0.95;
+
+/// Whether at least [`SAME_BASIN_SHARE`] of `model`'s inliers are inliers of `best` too.
+fn shares_inliers<E: Estimator>(estimator: &E, model: &E::Model, best: &E::Model, threshold_sq: f64) -> bool {
+    let (mut own, mut shared) = (0usize, 0usize);
+    for i in 0..estimator.num_data() {
+        if estimator.residual_sq(model, i) < threshold_sq {
+            own += 1;
+            if estimator.residual_sq(best, i) < threshold_sq {
+                shared += 1;
+            }
+        }
+    }
+    shared as f64 >= SAME_BASIN_SHARE * own as f64
 }
 
 /// Full MSAC score and inlier count (no early exit).
@@ -361,7 +388,8 @@ pub fn ransac_until<E: Estimator>(
         estimator.solve(&sample, &mut models);
         stats.models += models.len();
         for model in &models {
-            match verify(estimator, model, threshold_sq, raw_bar, sprt.as_ref()) {
+            let offset = rng.below(n);
+            match verify(estimator, model, threshold_sq, raw_bar, sprt.as_ref(), offset) {
                 Verdict::Rejected { tested, consistent, by_sprt } => {
                     if by_sprt {
                         stats.sprt_rejections += 1;
@@ -384,6 +412,19 @@ pub fn ransac_until<E: Estimator>(
                         continue;
                     }
                     raw_bar = score;
+                    // The test is designed for hypotheses as they come out of the solver.
+                    if let Some(s) = sprt.as_mut() {
+                        s.set_epsilon(inliers as f64 / n as f64);
+                    }
+                    let p_accept = sprt.as_ref().map_or(1.0, Sprt::acceptance);
+                    if let Some(b) = &best
+                        && best_inliers >= inliers
+                        && shares_inliers(estimator, model, b, threshold_sq)
+                    {
+                        // Same basin as the best: optimising it would find the best again (at 100 % inliers
+                        // every hypothesis does; this halved the solve time there).
+                        continue;
+                    }
                     let (mut candidate, mut candidate_score, mut candidate_inliers) =
                         (model.clone(), score, inliers);
                     if options.local_optimization {
@@ -395,11 +436,6 @@ pub fn ransac_until<E: Estimator>(
                                 (refined, refined_score, refined_inliers);
                         }
                     }
-                    // The test is designed for hypotheses as they come out of the solver.
-                    if let Some(s) = sprt.as_mut() {
-                        s.set_epsilon(inliers as f64 / n as f64);
-                    }
-                    let p_accept = sprt.as_ref().map_or(1.0, Sprt::acceptance);
                     if candidate_score >= best_score {
                         continue;
                     }

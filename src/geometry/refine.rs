@@ -54,9 +54,10 @@ pub struct RefineOptions {
     pub loss: RobustLoss,
     /// Maximum number of accepted or rejected LM steps. Default 25.
     pub max_iterations: usize,
-    /// Stop when the relative cost decrease of an accepted step is below this. Default 1e-10.
+    /// Stop when the relative cost decrease of an accepted step is below this. Default 1e-9: the pose is then
+    /// within about 1 % of its statistical uncertainty from the optimum (for 20 000 points).
     pub relative_cost_tolerance: f64,
-    /// Stop when the step (radians and metres) is below this. Default 1e-9 (PoseLib: 1e-8).
+    /// Stop when the step (radians and metres) is below this. Default 1e-8 (as PoseLib).
     pub step_tolerance: f64,
     /// Initial LM damping, relative to the diagonal of the normal equations. Default 1e-4.
     pub initial_damping: f64,
@@ -67,8 +68,8 @@ impl Default for RefineOptions {
         Self {
             loss: RobustLoss::Cauchy { scale_px: 1.0 },
             max_iterations: 25,
-            relative_cost_tolerance: 1e-10,
-            step_tolerance: 1e-9,
+            relative_cost_tolerance: 1e-9,
+            step_tolerance: 1e-8,
             initial_damping: 1e-4,
         }
     }
@@ -98,15 +99,17 @@ pub fn refine_pose(
     options: &RefineOptions,
     deadline: Option<Instant>,
 ) -> (CameraFromWorld, RefineSummary) {
+    let columns = Columns::gather(data, indices);
+    let loss = options.loss;
     let mut rotation = camera_from_world.rotation_matrix();
     let mut translation = camera_from_world.translation();
-    let mut cost = robust_cost(data, indices, &rotation, &translation, &options.loss);
+    let mut cost = columns.robust_cost(&rotation, &translation, &loss);
     let mut summary = RefineSummary { iterations: 0, initial_cost: cost, final_cost: cost };
     if indices.len() < 3 || !cost.is_finite() {
         return (camera_from_world, summary);
     }
     let mut damping = options.initial_damping;
-    let (mut hessian, mut gradient) = normal_equations(data, indices, &rotation, &translation, &options.loss);
+    let (mut hessian, mut gradient) = columns.normal_equations(&rotation, &translation, &loss);
     while summary.iterations < options.max_iterations {
         if deadline.is_some_and(|d| Instant::now() >= d) {
             break;
@@ -127,7 +130,7 @@ pub fn refine_pose(
         let delta_rotation = *Rotation3::new(omega).matrix();
         let new_rotation = delta_rotation * rotation;
         let new_translation = delta_rotation * translation + Vector3::new(step[3], step[4], step[5]);
-        let new_cost = robust_cost(data, indices, &new_rotation, &new_translation, &options.loss);
+        let new_cost = columns.robust_cost(&new_rotation, &new_translation, &loss);
         if new_cost < cost {
             let decrease = cost - new_cost;
             rotation = new_rotation;
@@ -137,7 +140,7 @@ pub fn refine_pose(
             if decrease <= options.relative_cost_tolerance * cost || step.norm() <= options.step_tolerance {
                 break;
             }
-            (hessian, gradient) = normal_equations(data, indices, &rotation, &translation, &options.loss);
+            (hessian, gradient) = columns.normal_equations(&rotation, &translation, &loss);
         } else {
             damping *= 10.0;
             if damping > MAX_DAMPING {
@@ -149,73 +152,147 @@ pub fn refine_pose(
     (CameraFromWorld::from_matrix_unchecked(rotation, translation), summary)
 }
 
-fn robust_cost(
-    data: &Correspondences,
-    indices: &[usize],
-    rotation: &Matrix3<f64>,
-    translation: &Vector3<f64>,
-    loss: &RobustLoss,
-) -> f64 {
-    let mut cost = 0.0;
-    for &i in indices {
-        let s = data.residual_sq(rotation, translation, i);
-        cost += if s.is_finite() { loss.cost_and_weight(s).0 } else { loss.cost_and_weight(f64::MAX).0 };
-    }
-    cost
+/// The correspondences being refined, gathered once into contiguous columns: every LM iteration then runs over
+/// plain arrays instead of indexing the whole set.
+struct Columns {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    u: Vec<f64>,
+    v: Vec<f64>,
+    fx: f64,
+    fy: f64,
 }
 
-/// Gauss-Newton normal equations `J^T W J` and `J^T W r` over the points in front of the camera.
-fn normal_equations(
-    data: &Correspondences,
-    indices: &[usize],
-    rotation: &Matrix3<f64>,
-    translation: &Vector3<f64>,
-    loss: &RobustLoss,
-) -> (Matrix6<f64>, Vector6<f64>) {
-    // Upper triangle of J^T W J accumulated in plain arrays, which LLVM keeps in registers.
-    let mut h = [0.0f64; 21];
-    let mut g = [0.0f64; 6];
-    let (fx, fy) = (data.fx, data.fy);
-    for &i in indices {
-        let p = rotation * data.points_world[i] + translation;
-        if !(p.z > 0.0) {
-            continue;
+/// Camera-frame point and pixel residual of one correspondence.
+struct Projected {
+    p: Vector3<f64>,
+    inv_z: f64,
+    ex: f64,
+    ey: f64,
+    in_front: bool,
+}
+
+impl Columns {
+    fn gather(data: &Correspondences, indices: &[usize]) -> Self {
+        let column = |f: &dyn Fn(usize) -> f64| indices.iter().map(|&i| f(i)).collect::<Vec<f64>>();
+        Self {
+            x: column(&|i| data.points_world[i].x),
+            y: column(&|i| data.points_world[i].y),
+            z: column(&|i| data.points_world[i].z),
+            u: column(&|i| data.centred_pixels[i].x),
+            v: column(&|i| data.centred_pixels[i].y),
+            fx: data.fx,
+            fy: data.fy,
         }
-        let inv_z = 1.0 / p.z;
-        let c = data.centred_pixels[i];
-        let ex = fx * p.x * inv_z - c.x;
-        let ey = fy * p.y * inv_z - c.y;
-        let (_, w) = loss.cost_and_weight(ex * ex + ey * ey);
-        if w == 0.0 {
-            continue;
-        }
-        // d(ex)/dp = (a, 0, b), d(ey)/dp = (0, c, d); dp/d(w, dt) = [-[p]x | I].
-        let a = fx * inv_z;
-        let b = -fx * p.x * inv_z * inv_z;
-        let cc = fy * inv_z;
-        let d = -fy * p.y * inv_z * inv_z;
-        let jx = [b * p.y, a * p.z - b * p.x, -a * p.y, a, 0.0, b];
-        let jy = [-cc * p.z + d * p.y, -d * p.x, cc * p.x, 0.0, cc, d];
-        let mut k = 0;
-        for r in 0..6 {
-            let (wx, wy) = (w * jx[r], w * jy[r]);
-            g[r] += wx * ex + wy * ey;
-            for col in r..6 {
-                h[k] += wx * jx[col] + wy * jy[col];
-                k += 1;
+    }
+
+    #[inline(always)]
+    fn project(&self, r: &Matrix3<f64>, t: &Vector3<f64>, k: usize) -> Projected {
+        let (x, y, z) = (self.x[k], self.y[k], self.z[k]);
+        let p = Vector3::new(
+            r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x,
+            r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y,
+            r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z,
+        );
+        let in_front = p.z > 0.0;
+        // A point behind the camera gets weight 0; a safe depth keeps 0 * inf out of the sums.
+        let inv_z = 1.0 / if in_front { p.z } else { 1.0 };
+        let ex = self.fx * p.x * inv_z - self.u[k];
+        let ey = self.fy * p.y * inv_z - self.v[k];
+        Projected { p, inv_z, ex, ey, in_front }
+    }
+
+    /// `sum rho(s)`; a point behind the camera costs `rho(infinity)` (Cauchy: a large constant, so that moving
+    /// points behind the camera is never cheaper).
+    fn robust_cost(&self, r: &Matrix3<f64>, t: &Vector3<f64>, loss: &RobustLoss) -> f64 {
+        let n = self.x.len();
+        match *loss {
+            RobustLoss::Trivial => (0..n)
+                .map(|k| {
+                    let q = self.project(r, t, k);
+                    if q.in_front { q.ex * q.ex + q.ey * q.ey } else { f64::MAX }
+                })
+                .sum(),
+            RobustLoss::Truncated { threshold_px } => {
+                let t2 = threshold_px * threshold_px;
+                (0..n)
+                    .map(|k| {
+                        let q = self.project(r, t, k);
+                        if q.in_front { (q.ex * q.ex + q.ey * q.ey).min(t2) } else { t2 }
+                    })
+                    .sum()
+            }
+            RobustLoss::Cauchy { scale_px } => {
+                // c^2 sum ln(1 + s/c^2), as c^2 ln(prod(1 + s/c^2)) over blocks of 32: one logarithm per block
+                // instead of per point (log1p was a fifth of a refinement's time). 32 factors of at most
+                // 1 + (behind-camera cap) stay far inside f64's range.
+                let c2 = scale_px * scale_px;
+                let cap = 1e6;
+                let mut total = 0.0;
+                for block in (0..n).step_by(32) {
+                    let mut product = 1.0;
+                    for k in block..(block + 32).min(n) {
+                        let q = self.project(r, t, k);
+                        let ratio =
+                            if q.in_front { ((q.ex * q.ex + q.ey * q.ey) / c2).min(cap) } else { cap };
+                        product *= 1.0 + ratio;
+                    }
+                    total += product.ln();
+                }
+                c2 * total
             }
         }
     }
-    let mut hessian = Matrix6::zeros();
-    let mut k = 0;
-    for r in 0..6 {
-        for col in r..6 {
-            hessian[(r, col)] = h[k];
-            hessian[(col, r)] = h[k];
-            k += 1;
+
+    /// Gauss-Newton normal equations `J^T W J` and `J^T W r` over the points in front of the camera.
+    fn normal_equations(
+        &self,
+        r: &Matrix3<f64>,
+        t: &Vector3<f64>,
+        loss: &RobustLoss,
+    ) -> (Matrix6<f64>, Vector6<f64>) {
+        // Upper triangle of J^T W J in a plain array, which LLVM keeps in registers.
+        let mut h = [0.0f64; 21];
+        let mut g = [0.0f64; 6];
+        for k in 0..self.x.len() {
+            let q = self.project(r, t, k);
+            if !q.in_front {
+                continue;
+            }
+            let (_, w) = loss.cost_and_weight(q.ex * q.ex + q.ey * q.ey);
+            if w == 0.0 {
+                continue;
+            }
+            let (p, inv_z) = (q.p, q.inv_z);
+            // d(ex)/dp = (a, 0, b), d(ey)/dp = (0, c, d); dp/d(w, dt) = [-[p]x | I].
+            let a = self.fx * inv_z;
+            let b = -self.fx * p.x * inv_z * inv_z;
+            let c = self.fy * inv_z;
+            let d = -self.fy * p.y * inv_z * inv_z;
+            let jx = [b * p.y, a * p.z - b * p.x, -a * p.y, a, 0.0, b];
+            let jy = [-c * p.z + d * p.y, -d * p.x, c * p.x, 0.0, c, d];
+            let mut idx = 0;
+            for row in 0..6 {
+                let (wx, wy) = (w * jx[row], w * jy[row]);
+                g[row] += wx * q.ex + wy * q.ey;
+                for col in row..6 {
+                    h[idx] += wx * jx[col] + wy * jy[col];
+                    idx += 1;
+                }
+            }
         }
+        let mut hessian = Matrix6::zeros();
+        let mut idx = 0;
+        for row in 0..6 {
+            for col in row..6 {
+                hessian[(row, col)] = h[idx];
+                hessian[(col, row)] = h[idx];
+                idx += 1;
+            }
+        }
+        (hessian, Vector6::from_row_slice(&g))
     }
-    (hessian, Vector6::from_row_slice(&g))
 }
 
 #[cfg(test)]
