@@ -3,7 +3,8 @@
 //! LO-RANSAC (Chum, Matas and Kittler, DAGM 2003) with MSAC scoring (Torr and Zisserman, 2000): every minimal
 //! sample is solved, each hypothesis is verified with Wald's sequential probability ratio test (SPRT; Chum and
 //! Matas, "Optimal Randomized RANSAC", PAMI 2008) so that bad hypotheses are rejected after a few dozen points,
-//! and each new best hypothesis is refined by the estimator's local optimisation. The loop stops when the
+//! and each hypothesis that beats the best score seen before optimisation (raw against raw) is refined by the
+//! estimator's local optimisation, unless its inliers are already the best model's. The loop stops when the
 //! probability of having missed an all-inlier sample falls below `1 - confidence`, or at the iteration or wall-time
 //! bound, whichever comes first. A given seed gives the same result unless the time bound cuts the run, or one
 //! of its local optimisations, short.
@@ -49,13 +50,14 @@ pub struct RansacOptions {
     pub min_iterations: usize,
     /// Iterations never exceeded. Default 100 000.
     pub max_iterations: usize,
-    /// Wall-time bound of the sampling loop and local optimisation; `None` for no bound. Default 200 ms.
+    /// Wall-time bound of the sampling loop and its local optimisations; `None` for no bound. Default 200 ms.
+    /// (`estimate_absolute_pose` applies it to the whole solve.)
     pub max_duration: Option<Duration>,
     /// Seed of the sampler. Default 0.
     pub seed: u64,
     /// Sequential verification; `None` scores every hypothesis on all data. Default on.
     pub sprt: Option<SprtOptions>,
-    /// Whether a new best model is locally optimised. Default true.
+    /// Whether promising hypotheses are locally optimised. Default true.
     pub local_optimization: bool,
 }
 
