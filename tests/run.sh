@@ -16,9 +16,23 @@ if [ ! -x "$venv/bin/ruff" ]; then
   python3 -m venv "$venv"
   "$venv/bin/pip" install --quiet ruff
 fi
+# The trainer (training/, editable) and its test dependencies, reinstalled only when its pyproject.toml or this
+# checkout's path changes (CI clones elsewhere): the stamp holds both. The first install takes minutes (torch from
+# PyPI is the CUDA build, 5.5 GiB); a reinstall with the dependencies present takes seconds.
+trainer_stamp="$venv/.ascore-training-stamp"
+trainer_hash="$(sha256sum training/pyproject.toml | cut -d' ' -f1) $PWD"
+if [ ! -f "$trainer_stamp" ] || [ "$(cat "$trainer_stamp")" != "$trainer_hash" ] \
+    || ! "$venv/bin/python" -c "import ascore_train" 2>/dev/null; then
+  "$venv/bin/pip" install --quiet -e "training[test]"
+  echo "$trainer_hash" >"$trainer_stamp"
+fi
 echo "== ruff"
 "$venv/bin/ruff" check --line-length 120 benches
 "$venv/bin/ruff" format --check --line-length 120 benches
+"$venv/bin/ruff" check --line-length 120 training
+"$venv/bin/ruff" format --check --line-length 120 training
+echo "== pytest (training)"
+"$venv/bin/python" -m pytest -q training/tests
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
