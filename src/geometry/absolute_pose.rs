@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use nalgebra::{Vector2, Vector3};
 
-use super::correspondences::{Correspondences, ShuffledColumns};
+use super::correspondences::{Columns, Correspondences};
 use super::p3p::p3p;
 use super::ransac::{self, Estimator, RansacOptions, RansacStats, StopReason};
 use super::refine::{RefineOptions, RobustLoss, refine_pose};
@@ -293,7 +293,7 @@ fn estimate_prepared(data: &Correspondences, options: &AbsolutePoseOptions, star
         );
     }
     // The verification order is shuffled with a seed of its own, derived from the sampler's.
-    let shuffled = ShuffledColumns::new(data, options.ransac.seed ^ 0x5EED_0F0D_E5ED);
+    let shuffled = Columns::shuffled(data, options.ransac.seed ^ 0x5EED_0F0D_E5ED);
     let estimator = AbsolutePoseEstimator { data, shuffled, local_refinement: options.local_refinement };
     let (best, ransac_stats, refinement_iterations) = match options.method {
         PoseMethod::LoRansac => {
@@ -382,7 +382,7 @@ fn inlier_indices(
 /// P3P hypotheses scored by reprojection error in pixels.
 struct AbsolutePoseEstimator<'a> {
     data: &'a Correspondences,
-    shuffled: ShuffledColumns,
+    shuffled: Columns,
     local_refinement: RefineOptions,
 }
 

@@ -20,10 +20,11 @@ pub struct Correspondences {
     pub(crate) fy: f64,
 }
 
-/// The correspondences in a fixed random order, one array per coordinate, for the RANSAC verification loop:
-/// the SPRT needs a random order, and contiguous arrays let the compiler vectorise the reprojection.
+/// A selection of the correspondences gathered into one contiguous array per coordinate: the loops that
+/// visit them many times (RANSAC verification, every Levenberg-Marquardt iteration) then run over plain arrays
+/// instead of indexing the whole set, and the compiler can vectorise the reprojection.
 #[derive(Debug, Clone)]
-pub(crate) struct ShuffledColumns {
+pub(crate) struct Columns {
     x: Vec<f64>,
     y: Vec<f64>,
     z: Vec<f64>,
@@ -33,16 +34,19 @@ pub(crate) struct ShuffledColumns {
     fy: f64,
 }
 
-impl ShuffledColumns {
-    /// Shuffles with a Fisher-Yates permutation drawn from `seed`.
-    pub(crate) fn new(data: &Correspondences, seed: u64) -> Self {
-        let n = data.len();
-        let mut order: Vec<usize> = (0..n).collect();
-        let mut rng = Rng::seed_from_u64(seed);
-        for i in (1..n).rev() {
-            order.swap(i, rng.below(i + 1));
-        }
-        let column = |f: &dyn Fn(usize) -> f64| order.iter().map(|&i| f(i)).collect::<Vec<f64>>();
+/// Camera-frame point and pixel residual of one gathered correspondence.
+pub(crate) struct Projected {
+    pub(crate) p: Vector3<f64>,
+    pub(crate) inv_z: f64,
+    pub(crate) ex: f64,
+    pub(crate) ey: f64,
+    pub(crate) in_front: bool,
+}
+
+impl Columns {
+    /// The correspondences `indices`, in that order.
+    pub(crate) fn gather(data: &Correspondences, indices: &[usize]) -> Self {
+        let column = |f: &dyn Fn(usize) -> f64| indices.iter().map(|&i| f(i)).collect::<Vec<f64>>();
         Self {
             x: column(&|i| data.points_world[i].x),
             y: column(&|i| data.points_world[i].y),
@@ -54,20 +58,52 @@ impl ShuffledColumns {
         }
     }
 
+    /// All correspondences in a Fisher-Yates order drawn from `seed` (the SPRT needs a random order).
+    pub(crate) fn shuffled(data: &Correspondences, seed: u64) -> Self {
+        let mut order: Vec<usize> = (0..data.len()).collect();
+        let mut rng = Rng::seed_from_u64(seed);
+        for i in (1..order.len()).rev() {
+            order.swap(i, rng.below(i + 1));
+        }
+        Self::gather(data, &order)
+    }
+
+    /// Number of gathered correspondences.
+    pub(crate) fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    /// Focal lengths (px).
+    pub(crate) fn focal(&self) -> (f64, f64) {
+        (self.fx, self.fy)
+    }
+
+    /// Reprojection of position `k` under `x_cam = r X + t`.
+    #[inline(always)]
+    pub(crate) fn project(&self, r: &Matrix3<f64>, t: &Vector3<f64>, k: usize) -> Projected {
+        let (x, y, z) = (self.x[k], self.y[k], self.z[k]);
+        let p = Vector3::new(
+            r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x,
+            r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y,
+            r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z,
+        );
+        let in_front = p.z > 0.0;
+        // Behind the camera: a safe depth keeps inf and NaN out of the arithmetic; callers test `in_front`.
+        let inv_z = 1.0 / if in_front { p.z } else { 1.0 };
+        let ex = self.fx * p.x * inv_z - self.u[k];
+        let ey = self.fy * p.y * inv_z - self.v[k];
+        Projected { p, inv_z, ex, ey, in_front }
+    }
+
     /// Squared reprojection errors (px^2) of positions `start..start + out.len()`; infinite behind the camera.
+    /// Written out rather than through [`Self::project`]: this is the RANSAC verification's inner loop, and going
+    /// through `project` measured 13-19 % slower at 5 % inliers (same poses; an A/B of two runs each on a loaded
+    /// machine, so indicative only).
     #[inline]
-    pub(crate) fn residuals_sq(
-        &self,
-        rotation: &Matrix3<f64>,
-        translation: &Vector3<f64>,
-        start: usize,
-        out: &mut [f64],
-    ) {
+    pub(crate) fn residuals_sq(&self, r: &Matrix3<f64>, t: &Vector3<f64>, start: usize, out: &mut [f64]) {
         let end = start + out.len();
         let (x, y, z) = (&self.x[start..end], &self.y[start..end], &self.z[start..end]);
         let (u, v) = (&self.u[start..end], &self.v[start..end]);
-        let r = rotation;
-        let t = translation;
         for k in 0..out.len() {
             let px = r[(0, 0)] * x[k] + r[(0, 1)] * y[k] + r[(0, 2)] * z[k] + t.x;
             let py = r[(1, 0)] * x[k] + r[(1, 1)] * y[k] + r[(1, 2)] * z[k] + t.y;

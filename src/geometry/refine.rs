@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use nalgebra::{Matrix3, Matrix6, Rotation3, Vector3, Vector6};
 
-use super::correspondences::Correspondences;
+use super::correspondences::{Columns, Correspondences};
 use super::transform::CameraFromWorld;
 
 /// Robust loss `rho(s)` of a squared residual `s` (px^2).
@@ -152,61 +152,12 @@ pub fn refine_pose(
     (CameraFromWorld::from_matrix_unchecked(rotation, translation), summary)
 }
 
-/// The correspondences being refined, gathered once into contiguous columns: every LM iteration then runs over
-/// plain arrays instead of indexing the whole set.
-struct Columns {
-    x: Vec<f64>,
-    y: Vec<f64>,
-    z: Vec<f64>,
-    u: Vec<f64>,
-    v: Vec<f64>,
-    fx: f64,
-    fy: f64,
-}
-
-/// Camera-frame point and pixel residual of one correspondence.
-struct Projected {
-    p: Vector3<f64>,
-    inv_z: f64,
-    ex: f64,
-    ey: f64,
-    in_front: bool,
-}
-
+/// Robust cost and normal equations of a refinement, over the gathered correspondences.
 impl Columns {
-    fn gather(data: &Correspondences, indices: &[usize]) -> Self {
-        let column = |f: &dyn Fn(usize) -> f64| indices.iter().map(|&i| f(i)).collect::<Vec<f64>>();
-        Self {
-            x: column(&|i| data.points_world[i].x),
-            y: column(&|i| data.points_world[i].y),
-            z: column(&|i| data.points_world[i].z),
-            u: column(&|i| data.centred_pixels[i].x),
-            v: column(&|i| data.centred_pixels[i].y),
-            fx: data.fx,
-            fy: data.fy,
-        }
-    }
-
-    #[inline(always)]
-    fn project(&self, r: &Matrix3<f64>, t: &Vector3<f64>, k: usize) -> Projected {
-        let (x, y, z) = (self.x[k], self.y[k], self.z[k]);
-        let p = Vector3::new(
-            r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x,
-            r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y,
-            r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z,
-        );
-        let in_front = p.z > 0.0;
-        // A point behind the camera gets weight 0; a safe depth keeps 0 * inf out of the sums.
-        let inv_z = 1.0 / if in_front { p.z } else { 1.0 };
-        let ex = self.fx * p.x * inv_z - self.u[k];
-        let ey = self.fy * p.y * inv_z - self.v[k];
-        Projected { p, inv_z, ex, ey, in_front }
-    }
-
     /// `sum rho(s)`; a point behind the camera costs `rho(infinity)` (Cauchy: a large constant, so that moving
     /// points behind the camera is never cheaper).
     fn robust_cost(&self, r: &Matrix3<f64>, t: &Vector3<f64>, loss: &RobustLoss) -> f64 {
-        let n = self.x.len();
+        let n = self.len();
         match *loss {
             RobustLoss::Trivial => (0..n)
                 .map(|k| {
@@ -255,7 +206,8 @@ impl Columns {
         // Upper triangle of J^T W J in a plain array, which LLVM keeps in registers.
         let mut h = [0.0f64; 21];
         let mut g = [0.0f64; 6];
-        for k in 0..self.x.len() {
+        let (fx, fy) = self.focal();
+        for k in 0..self.len() {
             let q = self.project(r, t, k);
             if !q.in_front {
                 continue;
@@ -266,10 +218,10 @@ impl Columns {
             }
             let (p, inv_z) = (q.p, q.inv_z);
             // d(ex)/dp = (a, 0, b), d(ey)/dp = (0, c, d); dp/d(w, dt) = [-[p]x | I].
-            let a = self.fx * inv_z;
-            let b = -self.fx * p.x * inv_z * inv_z;
-            let c = self.fy * inv_z;
-            let d = -self.fy * p.y * inv_z * inv_z;
+            let a = fx * inv_z;
+            let b = -fx * p.x * inv_z * inv_z;
+            let c = fy * inv_z;
+            let d = -fy * p.y * inv_z * inv_z;
             let jx = [b * p.y, a * p.z - b * p.x, -a * p.y, a, 0.0, b];
             let jy = [-c * p.z + d * p.y, -d * p.x, c * p.x, 0.0, c, d];
             let mut idx = 0;
