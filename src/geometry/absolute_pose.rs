@@ -2,7 +2,8 @@
 //!
 //! Two methods share the input validation, the P3P minimal solver and the refinement:
 //! - [`PoseMethod::LoRansac`] (default): LO-RANSAC with SPRT verification ([`super::ransac`]), local optimisation
-//!   by truncated-loss Levenberg-Marquardt, and a final Cauchy-loss refinement on the inliers (PoseLib's scheme).
+//!   by truncated-loss Levenberg-Marquardt in shrinking bands, and a final Cauchy-loss refinement on the inliers
+//!   with a scale set from the measured inlier noise.
 //! - [`PoseMethod::DsacStar`]: the DSAC*/ACE test-time RANSAC (64 hypotheses from 4-point-consistent P3P samples,
 //!   soft inlier count, arg-max, re-fitting on hard inliers until the inlier set stops growing), to reproduce the
 //!   paper's pipeline side by side. Unlike the original, its resampling is bounded by the time budget.
