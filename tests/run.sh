@@ -38,5 +38,7 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy"
 cargo clippy --locked --all-targets -- -D warnings
+echo "== cargo bench (smoke run of benches/solver.rs: prints timings, asserts nothing)"
+cargo test --locked --benches
 echo "== cargo test"
-cargo test --locked --all-targets
+cargo test --locked --lib --bins --tests
