@@ -100,14 +100,20 @@ class Dataset:
         return {"root": str(self.root), "layout": self.layout, "split": self.split, "frames": len(self.frames)}
 
 
-def read_pose(path: Path) -> np.ndarray:
-    """A 4x4 rigid transform from a text file; rejects anything that is not an invertible rigid motion."""
+def _read_matrix(path: Path, shape: tuple[int, int], what: str, shape_message: str) -> np.ndarray:
+    """A whitespace-separated matrix of `shape` from a text file, or a DatasetError naming the file."""
     try:
         matrix = np.loadtxt(path, dtype=np.float64)
     except (OSError, ValueError) as error:
-        raise DatasetError(f"{path}: cannot read pose ({error})") from None
-    if matrix.shape != (4, 4):
-        raise DatasetError(f"{path}: a pose must be a 4x4 matrix, found shape {matrix.shape}")
+        raise DatasetError(f"{path}: cannot read {what} ({error})") from None
+    if matrix.shape != shape:
+        raise DatasetError(f"{path}: {shape_message}, found shape {matrix.shape}")
+    return matrix
+
+
+def read_pose(path: Path) -> np.ndarray:
+    """A 4x4 rigid transform from a text file; rejects anything that is not an invertible rigid motion."""
+    matrix = _read_matrix(path, (4, 4), "pose", "a pose must be a 4x4 matrix")
     if not np.all(np.isfinite(matrix)):
         raise DatasetError(f"{path}: pose has non-finite values")
     if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
@@ -296,12 +302,7 @@ def _read_split_file(path: Path) -> list[str]:
 
 
 def _read_depth_intrinsics_file(path: Path) -> Intrinsics:
-    try:
-        k = np.loadtxt(path, dtype=np.float64)
-    except (OSError, ValueError) as error:
-        raise DatasetError(f"{path}: cannot read intrinsics ({error})") from None
-    if k.shape != (3, 3):
-        raise DatasetError(f"{path}: intrinsics must be a 3x3 matrix, found shape {k.shape}")
+    k = _read_matrix(path, (3, 3), "intrinsics", "intrinsics must be a 3x3 matrix")
     return Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], SEVEN_SCENES_DEPTH.width, SEVEN_SCENES_DEPTH.height)
 
 
