@@ -14,7 +14,7 @@ use nalgebra::{Vector2, Vector3};
 
 use super::correspondences::{Columns, Correspondences};
 use super::p3p::p3p;
-use super::ransac::{self, Estimator, RansacOptions, RansacStats, StopReason};
+use super::ransac::{self, Estimator, RansacOptions, RansacStats, StopReason, serialize_ms};
 use super::refine::{RefineOptions, RobustLoss, refine_pose};
 use super::rng::Rng;
 use super::transform::CameraFromWorld;
@@ -251,10 +251,6 @@ pub struct SolveStats {
     pub elapsed: Duration,
 }
 
-fn serialize_ms<S: serde::Serializer>(d: &Duration, s: S) -> Result<S::Ok, S::Error> {
-    s.serialize_f64(d.as_secs_f64() * 1e3)
-}
-
 /// Estimates `camera_from_world` from image observations `pixels` (of the distorted image, in px) and scene
 /// points `points_world` (m). Invalid input (mismatched lengths, non-finite values, bad options) is an error;
 /// valid input always gives a [`PoseOutcome`].
@@ -309,7 +305,7 @@ fn estimate_prepared(data: &Correspondences, options: &AbsolutePoseOptions, star
     };
     let threshold_sq = options.ransac.threshold * options.ransac.threshold;
     if matches!(options.method, PoseMethod::LoRansac) {
-        let inliers = inlier_indices(data, &camera_from_world, threshold_sq);
+        let inliers = data.inlier_indices(&camera_from_world, threshold_sq);
         if inliers.len() >= MIN_CORRESPONDENCES {
             let mut final_refinement = options.final_refinement;
             if let (Some(multiple), RobustLoss::Cauchy { .. }) =
@@ -371,15 +367,6 @@ fn inlier_noise_px(data: &Correspondences, camera_from_world: &CameraFromWorld, 
     *median / 1.1774
 }
 
-fn inlier_indices(
-    data: &Correspondences,
-    camera_from_world: &CameraFromWorld,
-    threshold_sq: f64,
-) -> Vec<usize> {
-    let (rotation, translation) = (camera_from_world.rotation_matrix(), camera_from_world.translation());
-    (0..data.len()).filter(|&i| data.residual_sq(&rotation, &translation, i) < threshold_sq).collect()
-}
-
 /// P3P hypotheses scored by reprojection error in pixels.
 struct AbsolutePoseEstimator<'a> {
     data: &'a Correspondences,
@@ -427,7 +414,7 @@ impl Estimator for AbsolutePoseEstimator<'_> {
         let mut last_count = 0;
         for multiple in LO_BAND_MULTIPLES {
             let band_px = threshold_px * multiple;
-            let inliers = inlier_indices(self.data, &pose, band_px * band_px);
+            let inliers = self.data.inlier_indices(&pose, band_px * band_px);
             if inliers.len() < MIN_CORRESPONDENCES {
                 break;
             }
@@ -526,7 +513,7 @@ fn dsacstar(
         return (None, stats, 0);
     };
     let mut pose = hypotheses[winner];
-    let mut inliers = inlier_indices(data, &pose, tau_sq);
+    let mut inliers = data.inlier_indices(&pose, tau_sq);
     let mut best_count = MIN_CORRESPONDENCES;
     let mut refinement_iterations = 0;
     let least_squares = RefineOptions { loss: RobustLoss::Trivial, ..RefineOptions::default() };
@@ -539,7 +526,7 @@ fn dsacstar(
         let (refined, summary) = refine_pose(data, &inliers, pose, &least_squares, deadline);
         pose = refined;
         refinement_iterations += summary.iterations;
-        inliers = inlier_indices(data, &pose, tau_sq);
+        inliers = data.inlier_indices(&pose, tau_sq);
     }
     let (score, num_inliers) = ransac::msac_score(estimator, &pose, tau_sq);
     stats.score = score;

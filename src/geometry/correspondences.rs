@@ -160,10 +160,26 @@ impl Correspondences {
 
     /// Number of correspondences that `camera_from_world` reprojects within `threshold_px`, in front of the camera.
     pub fn count_inliers(&self, camera_from_world: &CameraFromWorld, threshold_px: f64) -> usize {
-        let (rotation, translation) =
-            (camera_from_world.rotation().matrix(), camera_from_world.translation());
-        let threshold_sq = threshold_px * threshold_px;
-        (0..self.len()).filter(|&i| self.residual_sq(rotation, &translation, i) < threshold_sq).count()
+        self.inliers(camera_from_world, threshold_px * threshold_px).count()
+    }
+
+    /// Indices of the correspondences whose squared reprojection error is below `threshold_sq` (px^2).
+    pub(crate) fn inlier_indices(
+        &self,
+        camera_from_world: &CameraFromWorld,
+        threshold_sq: f64,
+    ) -> Vec<usize> {
+        self.inliers(camera_from_world, threshold_sq).collect()
+    }
+
+    fn inliers(
+        &self,
+        camera_from_world: &CameraFromWorld,
+        threshold_sq: f64,
+    ) -> impl Iterator<Item = usize> + '_ {
+        let rotation = *camera_from_world.rotation().matrix();
+        let translation = camera_from_world.translation();
+        (0..self.len()).filter(move |&i| self.residual_sq(&rotation, &translation, i) < threshold_sq)
     }
 
     /// Squared reprojection error (px^2) of correspondence `i` under `x_cam = R X + t`; infinite when the point
