@@ -564,7 +564,8 @@ mod tests {
         };
         let (_, stats) = ransac(&data, &options);
         assert_eq!(stats.stop, StopReason::TimeBudget);
-        assert!(stats.elapsed >= Duration::from_millis(30), "{:?}", stats.elapsed);
+        // The deadline is set just before the run's own clock starts, so allow a millisecond of slack.
+        assert!(stats.elapsed >= Duration::from_millis(29), "{:?}", stats.elapsed);
     }
 
     #[test]
