@@ -1,7 +1,8 @@
 //! The crate's error type: every fault a caller can see, each with a stable machine-readable code.
 //!
-//! Transports map it once (the command line prints `error[code]: message` and exits non-zero). A valid query
-//! that finds no pose is not an error; see [`crate::geometry::PoseOutcome`].
+//! Transports map it once: the command line prints `error[code]: message` and exits non-zero, HTTP answers RFC 9457
+//! problem+json (`api::problem`). A valid query that finds no pose is not an error; see
+//! [`crate::geometry::PoseOutcome`] and [`crate::localize::Localization`].
 
 use std::path::PathBuf;
 
@@ -29,6 +30,75 @@ pub enum Error {
         /// What is wrong.
         message: String,
     },
+    /// The configuration is invalid (file, environment or flags).
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    /// A request is malformed: a missing or unparsable field, an unknown option.
+    #[error("{0}")]
+    InvalidRequest(String),
+    /// No route matches the request path.
+    #[error("no route for {0}; see /openapi.json")]
+    RouteNotFound(String),
+    /// A scene id does not match the safe pattern (see [`crate::scene::SceneId`]).
+    #[error("invalid scene id {id:?}: {reason}")]
+    InvalidSceneId {
+        /// The rejected id, as given.
+        id: String,
+        /// Why it is rejected.
+        reason: &'static str,
+    },
+    /// No scene is registered under this id.
+    #[error("scene {0:?} is not registered")]
+    SceneNotFound(String),
+    /// The uploaded bytes are not a decodable JPEG or PNG image.
+    #[error("invalid image: {0}")]
+    InvalidImage(String),
+    /// The image decodes to more pixels than allowed (decompression bombs).
+    #[error("image is {width}x{height} = {pixels} pixels, more than the limit of {max_pixels}", pixels = u64::from(*width) * u64::from(*height))]
+    ImageTooLarge {
+        /// Width in pixels (after EXIF orientation).
+        width: u32,
+        /// Height in pixels.
+        height: u32,
+        /// The configured limit.
+        max_pixels: u64,
+    },
+    /// A request body is larger than the route allows.
+    #[error("request body is larger than the limit of {limit_bytes} bytes")]
+    BodyTooLarge {
+        /// The route's limit in bytes.
+        limit_bytes: usize,
+    },
+    /// An uploaded model is not a usable ONNX graph (not ONNX, unsupported ops, wrong output shape).
+    #[error("invalid model: {0}")]
+    InvalidModel(String),
+    /// An uploaded model has no ascore contract or one the server cannot serve.
+    #[error("invalid model contract: {0}")]
+    InvalidContract(String),
+    /// A bearer token is missing or wrong.
+    #[error("missing or invalid bearer token")]
+    Unauthorized,
+    /// Management is disabled because no admin token is configured.
+    #[error("scene management is disabled: no admin token is configured (set ASCORE_ADMIN_TOKEN)")]
+    ManagementDisabled,
+    /// All workers are busy and the queue is full; retry later.
+    #[error("server is overloaded; retry after {retry_after_s} s")]
+    Overloaded {
+        /// Suggested wait before retrying, in seconds.
+        retry_after_s: u64,
+    },
+    /// The request did not finish within the configured time.
+    #[error("request did not finish within {timeout_ms} ms")]
+    Timeout {
+        /// The configured limit in milliseconds.
+        timeout_ms: u64,
+    },
+    /// The model runtime failed on a valid input (a bug or a resource problem, not the client's fault).
+    #[error("inference failed: {0}")]
+    Inference(String),
+    /// An unexpected internal failure (a worker panicked, a lock was poisoned).
+    #[error("internal error: {0}")]
+    Internal(String),
 }
 
 impl Error {
@@ -43,6 +113,22 @@ impl Error {
             Error::Geometry(GeometryError::InvalidOptions(_)) => "invalid_solver_options",
             Error::Io { .. } => "io_error",
             Error::Format { .. } => "invalid_file_format",
+            Error::Config(_) => "invalid_config",
+            Error::InvalidRequest(_) => "invalid_request",
+            Error::RouteNotFound(_) => "route_not_found",
+            Error::InvalidSceneId { .. } => "invalid_scene_id",
+            Error::SceneNotFound(_) => "scene_not_found",
+            Error::InvalidImage(_) => "invalid_image",
+            Error::ImageTooLarge { .. } => "image_too_large",
+            Error::BodyTooLarge { .. } => "body_too_large",
+            Error::InvalidModel(_) => "invalid_model",
+            Error::InvalidContract(_) => "invalid_contract",
+            Error::Unauthorized => "unauthorized",
+            Error::ManagementDisabled => "management_disabled",
+            Error::Overloaded { .. } => "overloaded",
+            Error::Timeout { .. } => "timeout",
+            Error::Inference(_) => "inference_failed",
+            Error::Internal(_) => "internal",
         }
     }
 
@@ -68,12 +154,22 @@ mod tests {
             Error::from(GeometryError::InvalidOptions("x".into())),
             Error::io("a.json", std::io::Error::from(std::io::ErrorKind::NotFound)),
             Error::format("a.json", "bad"),
+            Error::SceneNotFound("kitchen".into()),
+            Error::ImageTooLarge { width: 20000, height: 20000, max_pixels: 1 << 26 },
         ];
         let codes: Vec<&str> = errors.iter().map(Error::code).collect();
         assert_eq!(
             codes,
-            ["non_finite_correspondence", "invalid_solver_options", "io_error", "invalid_file_format"]
+            [
+                "non_finite_correspondence",
+                "invalid_solver_options",
+                "io_error",
+                "invalid_file_format",
+                "scene_not_found",
+                "image_too_large"
+            ]
         );
         assert!(errors[2].to_string().starts_with("a.json: "));
+        assert!(errors[5].to_string().contains("400000000 pixels"));
     }
 }

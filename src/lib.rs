@@ -1,12 +1,21 @@
-//! ascore: A-SCoRe visual localization.
+//! ascore: A-SCoRe visual localization, served over HTTP.
 //!
-//! The crate is layered so that dependencies point one way: [`geometry`] (cameras, poses, PnP-RANSAC) knows only
-//! nalgebra; [`error`](Error) holds the crate's one error type with stable codes; the command line ([`cli`]) and
-//! the benchmark harnesses ([`bench`]) call into them.
+//! Dependencies point one way: [`geometry`] (cameras, poses, PnP-RANSAC) knows only nalgebra; [`model`] knows
+//! tract and the ONNX contract; [`scene`] stores and registers models; [`localize`] is the one pipeline every
+//! entry point calls; [`api`] is the only code that knows axum. [`compute`] bounds CPU work, [`metrics`] and
+//! [`config`] hold names and settings, [`Error`] the stable error codes. [`cli`] and [`bench`] are entry points.
 
+pub mod api;
 pub mod bench;
 pub mod cli;
+pub mod compute;
+pub mod config;
+pub mod decode;
 mod error;
 pub mod geometry;
+pub mod localize;
+pub mod metrics;
+pub mod model;
+pub mod scene;
 
 pub use error::Error;

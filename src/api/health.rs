@@ -1,0 +1,57 @@
+//! Liveness, readiness, metrics exposition and the OpenAPI document.
+
+use std::sync::atomic::Ordering;
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::{StatusCode, header};
+use axum::response::IntoResponse;
+
+use super::AppState;
+use super::problem::Problem;
+use crate::Error;
+
+/// Readiness answer.
+#[derive(Debug, serde::Serialize, utoipa::ToSchema)]
+pub struct Readiness {
+    /// `ready` or `draining`.
+    pub status: String,
+    /// Scenes loaded.
+    pub scenes: usize,
+}
+
+/// The process is alive.
+#[utoipa::path(get, path = "/healthz", tag = "health", responses((status = 200, description = "Alive", body = String)))]
+pub async fn healthz() -> &'static str {
+    "ok\n"
+}
+
+/// The server accepts queries (503 while shutting down).
+#[utoipa::path(get, path = "/readyz", tag = "health", responses(
+    (status = 200, description = "Ready", body = Readiness),
+    (status = 503, description = "Draining before shutdown", body = Readiness),
+))]
+pub async fn readyz(State(state): State<AppState>) -> impl IntoResponse {
+    let draining = state.draining.load(Ordering::SeqCst);
+    let body = Readiness {
+        status: if draining { "draining" } else { "ready" }.into(),
+        scenes: state.registry.len(),
+    };
+    (if draining { StatusCode::SERVICE_UNAVAILABLE } else { StatusCode::OK }, Json(body))
+}
+
+/// Prometheus text exposition.
+#[utoipa::path(get, path = "/metrics", tag = "health", responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain")))]
+pub async fn metrics(State(state): State<AppState>) -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.metrics.render())
+}
+
+/// This API's OpenAPI 3.1 document.
+pub async fn openapi() -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "application/json")], super::openapi::spec_json())
+}
+
+/// Unknown routes, answered as problem+json too.
+pub async fn not_found(uri: axum::http::Uri) -> Problem {
+    Problem(Error::RouteNotFound(uri.path().chars().take(200).collect()))
+}

@@ -1,0 +1,186 @@
+//! The HTTP transport, and the only code that knows axum: the router ([`app`]), shared state, authentication,
+//! body limits, the metrics middleware and graceful shutdown ([`serve`]).
+//!
+//! Handlers stay thin: extract, validate at the edge, call one library function on the compute pool, map the
+//! result. Errors leave through [`problem::Problem`] as RFC 9457 problem+json.
+
+mod health;
+mod localize;
+pub mod openapi;
+pub mod problem;
+mod scenes;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use axum::Router;
+use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::http::HeaderMap;
+use axum::middleware::{self, Next};
+use axum::response::Response;
+use axum::routing::{get, post};
+
+use crate::Error;
+use crate::compute::{ComputePool, GaugeGuard};
+use crate::config::ServeConfig;
+use crate::metrics::Metrics;
+use crate::scene::{SceneRegistry, SceneStore};
+use problem::ErrorCode;
+
+/// What every handler shares.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    /// Registered scenes.
+    pub registry: Arc<SceneRegistry>,
+    /// Bounded blocking pool for CPU work.
+    pub compute: ComputePool,
+    /// Metrics.
+    pub metrics: Metrics,
+    /// Validated configuration.
+    pub config: Arc<ServeConfig>,
+    /// Set when shutdown begins: `/readyz` answers 503 while in-flight requests drain.
+    pub draining: Arc<AtomicBool>,
+}
+
+impl AppState {
+    /// Opens the scene directory and loads its scenes; scenes that fail to load are logged and skipped.
+    pub fn open(config: ServeConfig) -> Result<Self, Error> {
+        crate::model::set_inference_threads(config.inference_threads);
+        let store = SceneStore::open(&config.scenes_dir)?;
+        let (registry, failures) = SceneRegistry::open(store)?;
+        for (id, error) in failures {
+            tracing::error!(scene = %id, code = error.code(), %error, "scene not loaded");
+        }
+        let metrics = Metrics::new();
+        metrics.scenes_loaded.set(registry.len() as i64);
+        let compute =
+            ComputePool::new(config.workers, config.queue_depth, config.retry_after_s, metrics.clone());
+        Ok(Self {
+            registry: Arc::new(registry),
+            compute,
+            metrics,
+            config: Arc::new(config),
+            draining: Arc::new(AtomicBool::new(false)),
+        })
+    }
+}
+
+/// Constant-time comparison, so that response timing does not reveal how much of a token matched.
+fn tokens_equal(a: &str, b: &str) -> bool {
+    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+fn bearer(headers: &HeaderMap) -> Option<&str> {
+    headers.get(axum::http::header::AUTHORIZATION)?.to_str().ok()?.strip_prefix("Bearer ")
+}
+
+/// Management routes need the admin token; with none configured, management is refused.
+pub(crate) fn require_admin(state: &AppState, headers: &HeaderMap) -> Result<(), Error> {
+    let expected = state.config.admin_token.as_deref().ok_or(Error::ManagementDisabled)?;
+    match bearer(headers) {
+        Some(given) if tokens_equal(given, expected) => Ok(()),
+        _ => Err(Error::Unauthorized),
+    }
+}
+
+/// Query and read routes need the query token when one is configured.
+pub(crate) fn require_query(state: &AppState, headers: &HeaderMap) -> Result<(), Error> {
+    let Some(expected) = state.config.query_token.as_deref() else { return Ok(()) };
+    match bearer(headers) {
+        Some(given) if tokens_equal(given, expected) => Ok(()),
+        _ => Err(Error::Unauthorized),
+    }
+}
+
+/// Refuses a body whose declared `Content-Length` is over `limit_bytes` before any of it is read, so that a
+/// client sending `Expect: 100-continue` gets the 413 without uploading. Bodies without a length are cut off
+/// at the limit while they are read.
+pub(crate) fn check_declared_length(headers: &HeaderMap, limit_bytes: usize) -> Result<(), Error> {
+    let declared = headers
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    match declared {
+        Some(length) if length > limit_bytes as u64 => Err(Error::BodyTooLarge { limit_bytes }),
+        _ => Ok(()),
+    }
+}
+
+/// Longest time spent discarding the body of a refused request.
+const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// Reads and discards up to `limit_bytes` of a body that will not be used, chunk by chunk (no buffering), so
+/// that a client still uploading when it is refused (unknown scene, bad token) reads the answer instead of a
+/// reset connection. Gives up at the limit or after [`DRAIN_TIMEOUT`].
+pub(crate) async fn drain(body: axum::body::Body, limit_bytes: usize) {
+    use http_body_util::BodyExt;
+    let mut body = body;
+    let mut seen = 0usize;
+    let _ = tokio::time::timeout(DRAIN_TIMEOUT, async {
+        while let Some(Ok(frame)) = body.frame().await {
+            seen += frame.data_ref().map_or(0, |d| d.len());
+            if seen > limit_bytes {
+                break;
+            }
+        }
+    })
+    .await;
+}
+
+/// Counts in-flight requests, times them and counts problem responses by code.
+async fn observe(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    let _in_flight = GaugeGuard::inc(&state.metrics.in_flight);
+    let started = Instant::now();
+    let response = next.run(request).await;
+    state.metrics.request_seconds.observe(started.elapsed().as_secs_f64());
+    if let Some(ErrorCode(code)) = response.extensions().get::<ErrorCode>() {
+        state.metrics.errors_total.with_label_values(&[code]).inc();
+    }
+    response
+}
+
+/// The router with every route and layer; tests can serve it on any listener.
+pub fn app(state: AppState) -> Router {
+    let image_limit = state.config.max_image_bytes;
+    let model_limit = state.config.max_model_bytes;
+    Router::new()
+        .route(
+            "/v1/scenes/{scene}/localize",
+            post(localize::localize).layer(DefaultBodyLimit::max(image_limit)),
+        )
+        .route("/v1/scenes", get(scenes::list))
+        .route(
+            "/v1/scenes/{scene}",
+            get(scenes::show)
+                .put(scenes::register)
+                .delete(scenes::remove)
+                .layer(DefaultBodyLimit::max(model_limit)),
+        )
+        .route("/metrics", get(health::metrics))
+        .route("/healthz", get(health::healthz))
+        .route("/readyz", get(health::readyz))
+        .route("/openapi.json", get(health::openapi))
+        .fallback(health::not_found)
+        .layer(middleware::from_fn_with_state(state.clone(), observe))
+        .with_state(state)
+}
+
+/// Serves `app` on `listener` until `shutdown` resolves, then stops accepting and drains in-flight requests.
+pub async fn serve(
+    state: AppState,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), Error> {
+    let draining = state.draining.clone();
+    let address = listener.local_addr().map_err(|e| Error::Internal(e.to_string()))?;
+    tracing::info!(%address, scenes = state.registry.len(), "serving");
+    axum::serve(listener, app(state))
+        .with_graceful_shutdown(async move {
+            shutdown.await;
+            draining.store(true, Ordering::SeqCst);
+            tracing::info!("shutting down: draining in-flight requests");
+        })
+        .await
+        .map_err(|e| Error::Internal(format!("server failed: {e}")))
+}

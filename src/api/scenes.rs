@@ -1,0 +1,217 @@
+//! Scene management: `GET /v1/scenes`, `GET|PUT|DELETE /v1/scenes/{scene}`. Uploads are one ONNX file as the
+//! raw body; the registry checks, builds and warms the model before it is persisted and swapped in.
+
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use axum::Json;
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{FromRequest, Path, Request, State};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::IntoResponse;
+use serde::Serialize;
+
+use super::problem::{Problem, ProblemDetails};
+use super::{AppState, check_declared_length, drain, require_admin, require_query};
+use crate::Error;
+use crate::scene::{Scene, SceneId};
+
+/// A registered scene.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct SceneSummary {
+    /// Scene id.
+    pub id: String,
+    /// `dense`.
+    pub mode: String,
+    /// Network input width in pixels; photos are resized to it.
+    pub input_width: usize,
+    /// Network input height in pixels.
+    pub input_height: usize,
+    /// Parameters of the network, from its contract.
+    pub parameters: Option<u64>,
+    /// Size of the ONNX file in bytes.
+    pub size_bytes: u64,
+    /// SHA-256 of the ONNX file, lowercase hex.
+    pub sha256: String,
+    /// When this model was loaded, RFC 3339 UTC.
+    pub loaded_at: String,
+    /// Runtime serving it (`tract`).
+    pub backend: String,
+}
+
+/// A registered scene with its contract.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct SceneDetails {
+    /// The summary.
+    #[serde(flatten)]
+    pub summary: SceneSummary,
+    /// The contract embedded in the ONNX file, verbatim.
+    #[schema(value_type = Object)]
+    pub contract: serde_json::Value,
+}
+
+/// The registered scenes.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct SceneList {
+    /// By id.
+    pub scenes: Vec<SceneSummary>,
+}
+
+/// RFC 3339 UTC timestamp with seconds (civil-from-days, Howard Hinnant's algorithm).
+fn rfc3339(time: SystemTime) -> String {
+    let secs = time.duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!("{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+fn summary(scene: &Scene) -> SceneSummary {
+    let contract = &scene.model.contract;
+    SceneSummary {
+        id: scene.id.to_string(),
+        mode: contract.mode.clone(),
+        input_width: contract.input.width,
+        input_height: contract.input.height,
+        parameters: contract.parameters,
+        size_bytes: scene.info.size_bytes,
+        sha256: scene.info.sha256.clone(),
+        loaded_at: rfc3339(scene.info.loaded_at),
+        backend: scene.model.backend_name().to_owned(),
+    }
+}
+
+fn details(scene: &Scene) -> SceneDetails {
+    SceneDetails { summary: summary(scene), contract: scene.model.contract.raw.clone() }
+}
+
+/// Lists the registered scenes.
+#[utoipa::path(get, path = "/v1/scenes", tag = "scenes", responses(
+    (status = 200, description = "Registered scenes", body = SceneList),
+    (status = 401, description = "Missing or wrong query token", body = ProblemDetails, content_type = "application/problem+json"),
+), security((), ("bearer" = [])))]
+pub async fn list(State(state): State<AppState>, headers: HeaderMap) -> Result<Json<SceneList>, Problem> {
+    require_query(&state, &headers)?;
+    let scenes = state.registry.list()?.iter().map(|s| summary(s)).collect();
+    Ok(Json(SceneList { scenes }))
+}
+
+/// One scene with its contract.
+#[utoipa::path(get, path = "/v1/scenes/{scene}", tag = "scenes", params(("scene" = String, Path, description = "Scene id")), responses(
+    (status = 200, description = "The scene", body = SceneDetails),
+    (status = 400, description = "Invalid scene id", body = ProblemDetails, content_type = "application/problem+json"),
+    (status = 404, description = "Unknown scene", body = ProblemDetails, content_type = "application/problem+json"),
+), security((), ("bearer" = [])))]
+pub async fn show(
+    State(state): State<AppState>,
+    Path(scene): Path<String>,
+    headers: HeaderMap,
+) -> Result<Json<SceneDetails>, Problem> {
+    require_query(&state, &headers)?;
+    let scene = state.registry.get(&SceneId::parse(&scene)?)?;
+    Ok(Json(details(&scene)))
+}
+
+/// Registers or replaces a scene from one ONNX file with its embedded contract (raw body).
+#[utoipa::path(put, path = "/v1/scenes/{scene}", tag = "scenes",
+    params(("scene" = String, Path, description = "Scene id: 1-64 of [a-z0-9_-], starting with a letter or digit")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "The ONNX file"),
+    responses(
+        (status = 201, description = "Registered", body = SceneDetails),
+        (status = 200, description = "Replaced; queries that started before finish on the old model", body = SceneDetails),
+        (status = 400, description = "Invalid scene id", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or wrong admin token", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 403, description = "Management disabled (no admin token configured)", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 413, description = "Body over the limit", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 422, description = "Not ONNX, no or bad contract, or the graph fails to build or run", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 503, description = "Overloaded", body = ProblemDetails, content_type = "application/problem+json"),
+    ),
+    security(("bearer" = [])),
+)]
+pub async fn register(
+    State(state): State<AppState>,
+    Path(scene): Path<String>,
+    headers: HeaderMap,
+    request: Request,
+) -> Result<impl IntoResponse, Problem> {
+    let limit_bytes = state.config.max_model_bytes;
+    // The token and the id are checked before a byte of the (possibly large) body is read; the refused body is
+    // drained up to the query limit only, so clients uploading big models should send `Expect: 100-continue`
+    // (curl does above 1 MB) to skip the upload altogether.
+    let checked = require_admin(&state, &headers).and_then(|()| SceneId::parse(&scene));
+    let id = match checked {
+        Ok(id) => id,
+        Err(error) => {
+            drain(request.into_body(), state.config.max_image_bytes).await;
+            return Err(Problem(error));
+        }
+    };
+    check_declared_length(&headers, limit_bytes)?;
+    let bytes = Bytes::from_request(request, &state).await.map_err(|e: BytesRejection| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            Error::BodyTooLarge { limit_bytes }
+        } else {
+            Error::InvalidRequest(format!("cannot read body: {}", e.body_text()))
+        }
+    })?;
+    let registry = state.registry.clone();
+    let result = state.compute.run(move || registry.register(id, &bytes)).await.and_then(|r| r);
+    let counter = |operation: &str, outcome: &str| {
+        state.metrics.scene_operations_total.with_label_values(&[operation, outcome]).inc();
+    };
+    match result {
+        Ok((scene, replaced)) => {
+            counter(if replaced { "replace" } else { "register" }, "ok");
+            state.metrics.scenes_loaded.set(state.registry.len() as i64);
+            tracing::info!(scene = %scene.id, replaced, sha256 = scene.info.sha256, "scene registered");
+            let status = if replaced { StatusCode::OK } else { StatusCode::CREATED };
+            Ok((status, Json(details(&scene))))
+        }
+        Err(error) => {
+            counter("register", "error");
+            Err(Problem(error))
+        }
+    }
+}
+
+/// Deletes a scene (its file too).
+#[utoipa::path(delete, path = "/v1/scenes/{scene}", tag = "scenes", params(("scene" = String, Path, description = "Scene id")), responses(
+    (status = 204, description = "Deleted"),
+    (status = 401, description = "Missing or wrong admin token", body = ProblemDetails, content_type = "application/problem+json"),
+    (status = 403, description = "Management disabled", body = ProblemDetails, content_type = "application/problem+json"),
+    (status = 404, description = "Unknown scene", body = ProblemDetails, content_type = "application/problem+json"),
+), security(("bearer" = [])))]
+pub async fn remove(
+    State(state): State<AppState>,
+    Path(scene): Path<String>,
+    headers: HeaderMap,
+) -> Result<StatusCode, Problem> {
+    require_admin(&state, &headers)?;
+    let id = SceneId::parse(&scene)?;
+    state.registry.remove(&id)?;
+    state.metrics.forget_scene(id.as_str());
+    state.metrics.scenes_loaded.set(state.registry.len() as i64);
+    state.metrics.scene_operations_total.with_label_values(&["delete", "ok"]).inc();
+    tracing::info!(scene = %id, "scene deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn rfc3339_matches_known_instants() {
+        assert_eq!(rfc3339(UNIX_EPOCH), "1970-01-01T00:00:00Z");
+        assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_secs(951_782_400)), "2000-02-29T00:00:00Z");
+        assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_secs(1_796_000_000)), "2026-11-30T00:53:20Z");
+    }
+}

@@ -1,0 +1,254 @@
+//! Server configuration: defaults, then a TOML file, then `ASCORE_*` environment variables, then command-line
+//! flags, each overriding the one before. Parsed raw (every field optional), then validated once into
+//! [`ServeConfig`], whose fields carry their units.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+
+use crate::Error;
+use crate::geometry::AbsolutePoseOptions;
+use crate::localize::{ConfidenceModel, PipelineConfig};
+
+/// Logistic confidence fitted on the demo scene's held-out RedKitchen frames (README, "Confidence").
+pub const DEFAULT_CONFIDENCE: ConfidenceModel =
+    ConfidenceModel { intercept: -6.0, per_log_inlier: 1.2, per_inlier_ratio: 4.0 };
+
+/// One layer of settings; every field optional. Also the schema of the TOML file.
+#[derive(Debug, Default, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawConfig {
+    /// Listen address, `ADDR:PORT`.
+    pub listen: Option<String>,
+    /// Scene directory.
+    pub scenes: Option<PathBuf>,
+    /// Bearer token for scene management (`ASCORE_ADMIN_TOKEN`); without one, management is refused.
+    pub admin_token: Option<String>,
+    /// Bearer token for queries (`ASCORE_QUERY_TOKEN`); without one, queries are open.
+    pub query_token: Option<String>,
+    /// Concurrent pipeline runs (default: available CPU cores).
+    pub workers: Option<usize>,
+    /// Queries that may wait for a worker before the server answers 503 (default 16).
+    pub queue_depth: Option<usize>,
+    /// Threads tract's matrix products use per inference (default 1).
+    pub inference_threads: Option<usize>,
+    /// Largest localize request body in bytes (default 32 MiB).
+    pub max_image_bytes: Option<usize>,
+    /// Largest scene upload in bytes (default 512 MiB).
+    pub max_model_bytes: Option<usize>,
+    /// Largest decoded image in pixels (default 40 000 000).
+    pub max_image_pixels: Option<u64>,
+    /// Time limit of one request in milliseconds (default 30 000).
+    pub request_timeout_ms: Option<u64>,
+    /// Seconds a client should wait after a 503 (default 1).
+    pub retry_after_s: Option<u64>,
+    /// PnP-RANSAC inlier threshold in model-input pixels (default 10).
+    pub ransac_threshold_px: Option<f64>,
+    /// PnP-RANSAC time budget per query in milliseconds (default 200).
+    pub ransac_time_budget_ms: Option<u64>,
+    /// Fewest inliers of a localized pose (default 10, as the trainer's `evaluate`).
+    pub min_inliers: Option<usize>,
+    /// Confidence calibration (default [`DEFAULT_CONFIDENCE`]).
+    pub confidence: Option<ConfidenceModel>,
+}
+
+impl RawConfig {
+    /// Reads a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self, Error> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        toml::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))
+    }
+
+    /// Reads `ASCORE_*` variables through `get` (the process environment in the server).
+    pub fn from_env(get: impl Fn(&str) -> Option<String>) -> Result<Self, Error> {
+        fn parsed<T: std::str::FromStr>(
+            get: &impl Fn(&str) -> Option<String>,
+            key: &str,
+        ) -> Result<Option<T>, Error>
+        where
+            T::Err: std::fmt::Display,
+        {
+            get(key)
+                .map(|v| v.trim().parse::<T>().map_err(|e| Error::Config(format!("{key}={v:?}: {e}"))))
+                .transpose()
+        }
+        Ok(Self {
+            listen: get("ASCORE_LISTEN"),
+            scenes: get("ASCORE_SCENES").map(PathBuf::from),
+            admin_token: get("ASCORE_ADMIN_TOKEN"),
+            query_token: get("ASCORE_QUERY_TOKEN"),
+            workers: parsed(&get, "ASCORE_WORKERS")?,
+            queue_depth: parsed(&get, "ASCORE_QUEUE_DEPTH")?,
+            inference_threads: parsed(&get, "ASCORE_INFERENCE_THREADS")?,
+            max_image_bytes: parsed(&get, "ASCORE_MAX_IMAGE_BYTES")?,
+            max_model_bytes: parsed(&get, "ASCORE_MAX_MODEL_BYTES")?,
+            max_image_pixels: parsed(&get, "ASCORE_MAX_IMAGE_PIXELS")?,
+            request_timeout_ms: parsed(&get, "ASCORE_REQUEST_TIMEOUT_MS")?,
+            retry_after_s: parsed(&get, "ASCORE_RETRY_AFTER_S")?,
+            ransac_threshold_px: parsed(&get, "ASCORE_RANSAC_THRESHOLD_PX")?,
+            ransac_time_budget_ms: parsed(&get, "ASCORE_RANSAC_TIME_BUDGET_MS")?,
+            min_inliers: parsed(&get, "ASCORE_MIN_INLIERS")?,
+            confidence: None,
+        })
+    }
+
+    /// `self` with every field that `over` sets replaced.
+    pub fn overridden_by(self, over: RawConfig) -> Self {
+        Self {
+            listen: over.listen.or(self.listen),
+            scenes: over.scenes.or(self.scenes),
+            admin_token: over.admin_token.or(self.admin_token),
+            query_token: over.query_token.or(self.query_token),
+            workers: over.workers.or(self.workers),
+            queue_depth: over.queue_depth.or(self.queue_depth),
+            inference_threads: over.inference_threads.or(self.inference_threads),
+            max_image_bytes: over.max_image_bytes.or(self.max_image_bytes),
+            max_model_bytes: over.max_model_bytes.or(self.max_model_bytes),
+            max_image_pixels: over.max_image_pixels.or(self.max_image_pixels),
+            request_timeout_ms: over.request_timeout_ms.or(self.request_timeout_ms),
+            retry_after_s: over.retry_after_s.or(self.retry_after_s),
+            ransac_threshold_px: over.ransac_threshold_px.or(self.ransac_threshold_px),
+            ransac_time_budget_ms: over.ransac_time_budget_ms.or(self.ransac_time_budget_ms),
+            min_inliers: over.min_inliers.or(self.min_inliers),
+            confidence: over.confidence.or(self.confidence),
+        }
+    }
+}
+
+/// The validated server configuration.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// Listen address.
+    pub listen: SocketAddr,
+    /// Scene directory.
+    pub scenes_dir: PathBuf,
+    /// Management token; `None` refuses management.
+    pub admin_token: Option<String>,
+    /// Query token; `None` leaves queries open.
+    pub query_token: Option<String>,
+    /// Concurrent pipeline runs.
+    pub workers: usize,
+    /// Waiting queries before 503.
+    pub queue_depth: usize,
+    /// tract threads per inference.
+    pub inference_threads: usize,
+    /// Localize body limit in bytes.
+    pub max_image_bytes: usize,
+    /// Scene upload limit in bytes.
+    pub max_model_bytes: usize,
+    /// Request time limit.
+    pub request_timeout: Duration,
+    /// Retry-After of 503 answers, in seconds.
+    pub retry_after_s: u64,
+    /// The localization pipeline's settings.
+    pub pipeline: PipelineConfig,
+}
+
+fn token(value: Option<String>, name: &str) -> Result<Option<String>, Error> {
+    match value {
+        None => Ok(None),
+        Some(t) if t.is_empty() => Ok(None),
+        Some(t) if t.len() < 16 || t.chars().any(|c| c.is_whitespace() || c.is_control()) => {
+            Err(Error::Config(format!(
+                "{name} must be at least 16 characters without spaces or control characters"
+            )))
+        }
+        Some(t) => Ok(Some(t)),
+    }
+}
+
+fn positive<T: PartialOrd + Default + std::fmt::Display>(value: T, name: &str) -> Result<T, Error> {
+    if value > T::default() {
+        Ok(value)
+    } else {
+        Err(Error::Config(format!("{name} must be positive, got {value}")))
+    }
+}
+
+impl ServeConfig {
+    /// Validates a merged raw configuration, filling defaults.
+    pub fn from_raw(raw: RawConfig) -> Result<Self, Error> {
+        let listen_text = raw.listen.unwrap_or_else(|| "127.0.0.1:8080".into());
+        let listen = listen_text
+            .parse()
+            .map_err(|e| Error::Config(format!("listen {listen_text:?} is not ADDR:PORT: {e}")))?;
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let threshold_px = raw.ransac_threshold_px.unwrap_or(10.0);
+        if !(threshold_px.is_finite() && threshold_px > 0.0) {
+            return Err(Error::Config(format!("ransac_threshold_px must be positive, got {threshold_px}")));
+        }
+        let mut solver = AbsolutePoseOptions::default().with_threshold(threshold_px);
+        solver.ransac.max_duration = Some(Duration::from_millis(positive(
+            raw.ransac_time_budget_ms.unwrap_or(200),
+            "ransac_time_budget_ms",
+        )?));
+        solver.min_inliers = positive(raw.min_inliers.unwrap_or(10), "min_inliers")?;
+        solver.validate().map_err(|e| Error::Config(e.to_string()))?;
+        let confidence = raw.confidence.unwrap_or(DEFAULT_CONFIDENCE);
+        if ![confidence.intercept, confidence.per_log_inlier, confidence.per_inlier_ratio]
+            .iter()
+            .all(|v| v.is_finite())
+        {
+            return Err(Error::Config("confidence coefficients must be finite".into()));
+        }
+        Ok(Self {
+            listen,
+            scenes_dir: raw.scenes.unwrap_or_else(|| PathBuf::from("models")),
+            admin_token: token(raw.admin_token, "admin_token (ASCORE_ADMIN_TOKEN)")?,
+            query_token: token(raw.query_token, "query_token (ASCORE_QUERY_TOKEN)")?,
+            workers: positive(raw.workers.unwrap_or(cores), "workers")?,
+            queue_depth: raw.queue_depth.unwrap_or(16),
+            inference_threads: positive(raw.inference_threads.unwrap_or(1), "inference_threads")?,
+            max_image_bytes: positive(raw.max_image_bytes.unwrap_or(32 << 20), "max_image_bytes")?,
+            max_model_bytes: positive(raw.max_model_bytes.unwrap_or(512 << 20), "max_model_bytes")?,
+            request_timeout: Duration::from_millis(positive(
+                raw.request_timeout_ms.unwrap_or(30_000),
+                "request_timeout_ms",
+            )?),
+            retry_after_s: raw.retry_after_s.unwrap_or(1),
+            pipeline: PipelineConfig {
+                max_pixels: positive(raw.max_image_pixels.unwrap_or(40_000_000), "max_image_pixels")?,
+                solver,
+                confidence,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layers_override_in_order_and_defaults_fill_the_rest() {
+        let file: RawConfig =
+            toml::from_str("listen = \"0.0.0.0:9000\"\nworkers = 3\nqueue_depth = 5").expect("toml");
+        let env = RawConfig::from_env(|k| (k == "ASCORE_WORKERS").then(|| "4".to_owned())).expect("env");
+        let flags = RawConfig { scenes: Some("scenes".into()), ..RawConfig::default() };
+        let config = ServeConfig::from_raw(file.overridden_by(env).overridden_by(flags)).expect("valid");
+        assert_eq!(config.listen.to_string(), "0.0.0.0:9000");
+        assert_eq!((config.workers, config.queue_depth), (4, 5));
+        assert_eq!(config.scenes_dir, PathBuf::from("scenes"));
+        assert_eq!(config.admin_token, None);
+        assert_eq!(config.pipeline.solver.min_inliers, 10);
+    }
+
+    #[test]
+    fn rejects_bad_values_with_the_key_named() {
+        let bad = [
+            RawConfig { listen: Some("localhost".into()), ..RawConfig::default() },
+            RawConfig { workers: Some(0), ..RawConfig::default() },
+            RawConfig { admin_token: Some("short".into()), ..RawConfig::default() },
+            RawConfig { ransac_threshold_px: Some(f64::NAN), ..RawConfig::default() },
+        ];
+        for raw in bad {
+            assert_eq!(ServeConfig::from_raw(raw).expect_err("invalid").code(), "invalid_config");
+        }
+        let error =
+            RawConfig::from_env(|k| (k == "ASCORE_WORKERS").then(|| "many".to_owned())).expect_err("bad");
+        assert!(error.to_string().contains("ASCORE_WORKERS"), "{error}");
+        assert!(toml::from_str::<RawConfig>("listne = \"x\"").is_err(), "unknown keys are refused");
+    }
+}

@@ -1,0 +1,163 @@
+//! Prometheus metrics: every name, label and bucket in one place.
+//!
+//! Conventions (prometheus.io/docs/practices/naming): base units (`_seconds`), `_total` counters, the `ascore_`
+//! prefix. Label values are bounded: `scene` only takes registered scene ids (and is removed with the scene),
+//! `stage`, `outcome`, `operation` and `code` take values from fixed sets.
+
+use prometheus::{
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry, TextEncoder,
+};
+
+use crate::localize::Localization;
+
+/// Pipeline stages timed per query (the `stage` label).
+pub const STAGES: [&str; 5] = ["decode", "preprocess", "inference", "ransac", "total"];
+
+/// Latency buckets in seconds: 1 ms to 10 s.
+const LATENCY_BUCKETS_S: [f64; 14] =
+    [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 7.5, 10.0];
+
+/// The server's metrics. Cheap to clone (handles into one registry).
+#[derive(Debug, Clone)]
+pub struct Metrics {
+    registry: Registry,
+    /// `ascore_localize_stage_duration_seconds{scene, stage}`.
+    pub stage_seconds: HistogramVec,
+    /// `ascore_localize_requests_total{scene, outcome}`; outcome `localized`, `not_localized` or `error`.
+    pub localize_total: IntCounterVec,
+    /// `ascore_localize_inlier_ratio{scene}` of localized queries.
+    pub inlier_ratio: HistogramVec,
+    /// `ascore_http_errors_total{code}`: problem responses by stable code.
+    pub errors_total: IntCounterVec,
+    /// `ascore_scene_operations_total{operation, outcome}`; operation `register`, `replace`, `delete`.
+    pub scene_operations_total: IntCounterVec,
+    /// `ascore_scenes_loaded`.
+    pub scenes_loaded: IntGauge,
+    /// `ascore_http_requests_in_flight`.
+    pub in_flight: IntGauge,
+    /// `ascore_compute_queue_depth`: jobs admitted and waiting for a worker.
+    pub queue_depth: IntGauge,
+    /// `ascore_http_request_duration_seconds`: all requests, end to end inside the server.
+    pub request_seconds: Histogram,
+}
+
+fn registered<T: prometheus::core::Collector + Clone + 'static>(registry: &Registry, metric: T) -> T {
+    registry
+        .register(Box::new(metric.clone()))
+        .unwrap_or_else(|e| unreachable!("metric names are unique: {e}"));
+    metric
+}
+
+impl Metrics {
+    /// Creates the metrics in a fresh registry.
+    pub fn new() -> Self {
+        let registry = Registry::new();
+        let latency =
+            |name: &str, help: &str| HistogramOpts::new(name, help).buckets(LATENCY_BUCKETS_S.to_vec());
+        let build = || -> prometheus::Result<Self> {
+            Ok(Self {
+                stage_seconds: registered(
+                    &registry,
+                    HistogramVec::new(
+                        latency(
+                            "ascore_localize_stage_duration_seconds",
+                            "Time per pipeline stage of localize queries.",
+                        ),
+                        &["scene", "stage"],
+                    )?,
+                ),
+                localize_total: registered(
+                    &registry,
+                    IntCounterVec::new(
+                        Opts::new("ascore_localize_requests_total", "Localize queries by scene and outcome."),
+                        &["scene", "outcome"],
+                    )?,
+                ),
+                inlier_ratio: registered(
+                    &registry,
+                    HistogramVec::new(
+                        HistogramOpts::new(
+                            "ascore_localize_inlier_ratio",
+                            "Inlier ratio of localized queries.",
+                        )
+                        .buckets(vec![0.02, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]),
+                        &["scene"],
+                    )?,
+                ),
+                errors_total: registered(
+                    &registry,
+                    IntCounterVec::new(
+                        Opts::new("ascore_http_errors_total", "Problem responses by code."),
+                        &["code"],
+                    )?,
+                ),
+                scene_operations_total: registered(
+                    &registry,
+                    IntCounterVec::new(
+                        Opts::new("ascore_scene_operations_total", "Scene management operations by outcome."),
+                        &["operation", "outcome"],
+                    )?,
+                ),
+                scenes_loaded: registered(
+                    &registry,
+                    IntGauge::new("ascore_scenes_loaded", "Scenes loaded.")?,
+                ),
+                in_flight: registered(
+                    &registry,
+                    IntGauge::new("ascore_http_requests_in_flight", "HTTP requests being served.")?,
+                ),
+                queue_depth: registered(
+                    &registry,
+                    IntGauge::new("ascore_compute_queue_depth", "Jobs waiting for a compute worker.")?,
+                ),
+                request_seconds: registered(
+                    &registry,
+                    Histogram::with_opts(latency(
+                        "ascore_http_request_duration_seconds",
+                        "HTTP request duration inside the server.",
+                    ))?,
+                ),
+                registry: registry.clone(),
+            })
+        };
+        build().unwrap_or_else(|e| unreachable!("metric definitions are valid: {e}"))
+    }
+
+    /// Records a localize answer.
+    pub fn observe_localization(&self, answer: &Localization) {
+        let t = &answer.timings_ms;
+        for (stage, value_ms) in STAGES.iter().zip([t.decode, t.preprocess, t.inference, t.ransac, t.total]) {
+            self.stage_seconds.with_label_values(&[answer.scene.as_str(), stage]).observe(value_ms / 1e3);
+        }
+        let outcome = if answer.localized { "localized" } else { "not_localized" };
+        self.localize_total.with_label_values(&[answer.scene.as_str(), outcome]).inc();
+        if answer.localized {
+            self.inlier_ratio.with_label_values(&[answer.scene.as_str()]).observe(answer.inlier_ratio);
+        }
+    }
+
+    /// Drops every series labelled with a deleted scene, so labels stay bounded by the registered scenes.
+    pub fn forget_scene(&self, scene: &str) {
+        for stage in STAGES {
+            let _ = self.stage_seconds.remove_label_values(&[scene, stage]);
+        }
+        for outcome in ["localized", "not_localized", "error"] {
+            let _ = self.localize_total.remove_label_values(&[scene, outcome]);
+        }
+        let _ = self.inlier_ratio.remove_label_values(&[scene]);
+    }
+
+    /// The text exposition format.
+    pub fn render(&self) -> String {
+        let mut buffer = Vec::new();
+        // Encoding into a Vec cannot fail for well-formed metric families.
+        let _ = TextEncoder::new().encode(&self.registry.gather(), &mut buffer);
+        String::from_utf8(buffer).unwrap_or_default()
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
