@@ -48,11 +48,38 @@ enum Command {
         #[arg(long)]
         image: PathBuf,
         /// fx,fy,cx,cy of the photo in pixels.
-        #[arg(long, value_delimiter = ',', num_args = 4)]
+        #[arg(long, value_delimiter = ',', required = true)]
         intrinsics: Vec<f64>,
         /// Camera axes of the answer: opencv, opengl or arkit.
         #[arg(long, default_value = "opencv")]
         axes: String,
+    },
+    /// Evaluates a scene on a dataset's frames with the served pipeline (DSAC*/ACE metrics).
+    Eval {
+        /// The scene: an ONNX file with its contract.
+        #[arg(long)]
+        scene: PathBuf,
+        /// Dataset folder (flat 7-Scenes layout: frame-XXXXXX.color.jpg + .pose.txt, or a frames/ subfolder).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Frame numbers: `0-99,200-239,512` (default all).
+        #[arg(long)]
+        frames: Option<String>,
+        /// fx,fy,cx,cy of the images in pixels (default 7-Scenes colour: 525,525,320,240).
+        #[arg(long, value_delimiter = ',', default_values_t = [525.0, 525.0, 320.0, 240.0])]
+        intrinsics: Vec<f64>,
+        /// Write the summary and per-frame results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write the per-frame CSV.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+    },
+    /// Probes a running server's /healthz (exit 0 when it answers 200); the container health check.
+    Health {
+        /// Server address, ADDR:PORT.
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        address: String,
     },
     /// Prints the OpenAPI 3.1 document of the HTTP API.
     Openapi,
@@ -158,16 +185,97 @@ fn localize_once(scene: &Path, image: &Path, intrinsics: &[f64], axes: &str) -> 
     let bytes = std::fs::read(scene).map_err(|e| crate::Error::io(scene, e))?;
     let model = SceneModel::from_onnx_bytes(&bytes)?;
     let image_bytes = std::fs::read(image).map_err(|e| crate::Error::io(image, e))?;
-    let &[fx, fy, cx, cy] = intrinsics else {
-        return Err(crate::Error::InvalidRequest("--intrinsics takes fx,fy,cx,cy".into()));
-    };
-    let camera = Camera::pinhole(fx, fy, cx, cy)?;
+    let camera = camera_from(intrinsics)?;
     let options = LocalizeOptions { axes: AxisConvention::parse(axes)?, ..LocalizeOptions::default() };
     let config = ServeConfig::from_raw(RawConfig::default())?;
     let name = scene.file_stem().and_then(|s| s.to_str()).unwrap_or("scene");
     let answer = crate::localize::localize(name, &model, &image_bytes, &camera, &options, &config.pipeline)?;
     println!("{}", serde_json::to_string_pretty(&answer).unwrap_or_default());
     Ok(())
+}
+
+fn camera_from(intrinsics: &[f64]) -> Result<Camera, crate::Error> {
+    let &[fx, fy, cx, cy] = intrinsics else {
+        return Err(crate::Error::InvalidRequest("--intrinsics takes fx,fy,cx,cy".into()));
+    };
+    Ok(Camera::pinhole(fx, fy, cx, cy)?)
+}
+
+fn write_file(path: &Path, text: &str) -> Result<(), crate::Error> {
+    std::fs::write(path, text).map_err(|e| crate::Error::io(path, e))
+}
+
+struct EvalArgs {
+    scene: PathBuf,
+    dataset: PathBuf,
+    frames: Option<String>,
+    intrinsics: Vec<f64>,
+    json: Option<PathBuf>,
+    csv: Option<PathBuf>,
+}
+
+fn evaluate(args: EvalArgs) -> Result<(), crate::Error> {
+    use crate::eval::{csv, evaluate_frame, flat_frames, parse_frame_list, summarise};
+    let camera = camera_from(&args.intrinsics)?;
+    let selection = args.frames.as_deref().map(parse_frame_list).transpose()?;
+    let frames = flat_frames(&args.dataset, selection.as_deref())?;
+    let bytes = std::fs::read(&args.scene).map_err(|e| crate::Error::io(&args.scene, e))?;
+    let model = SceneModel::from_onnx_bytes(&bytes)?;
+    let config = ServeConfig::from_raw(RawConfig::default())?;
+    let name = args.scene.file_stem().and_then(|s| s.to_str()).unwrap_or("scene").to_owned();
+    let mut results = Vec::with_capacity(frames.len());
+    for (k, frame) in frames.iter().enumerate() {
+        let result = evaluate_frame(&name, &model, frame, &camera, &config.pipeline);
+        if let Some(error) = &result.error {
+            eprintln!("skipped {}: {error}", frame.name);
+        }
+        results.push(result);
+        if (k + 1) % 10 == 0 || k + 1 == frames.len() {
+            eprint!("\reval: {}/{} frames", k + 1, frames.len());
+        }
+    }
+    eprintln!();
+    let summary = summarise(&results);
+    let cell = |v: Option<f64>| v.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
+    println!("frames {}  localized {}  unreadable {}", summary.frames, summary.localized, summary.unreadable);
+    println!(
+        "median {} cm / {} deg | 5cm/5deg {:.1} % | 2cm/2deg {:.1} % | 10cm/5deg {:.1} % | 1cm/1deg {:.1} % | not localized {:.1} %",
+        cell(summary.median_translation_cm),
+        cell(summary.median_rotation_deg),
+        summary.pct_5cm_5deg,
+        summary.pct_2cm_2deg,
+        summary.pct_10cm_5deg,
+        summary.pct_1cm_1deg,
+        summary.pct_not_localized
+    );
+    println!("time median {} ms, p95 {} ms", cell(summary.median_ms), cell(summary.p95_ms));
+    println!("({})", summary.definitions);
+    if let Some(path) = &args.csv {
+        write_file(path, &csv(&results))?;
+    }
+    if let Some(path) = &args.json {
+        let report = serde_json::json!({"model": args.scene, "summary": summary, "frames": results});
+        write_file(path, &(serde_json::to_string_pretty(&report).unwrap_or_default() + "\n"))?;
+    }
+    Ok(())
+}
+
+/// GET /healthz over a plain TCP connection (no HTTP client dependency in the binary), 5 s timeout.
+fn health(address: &str) -> Result<(), crate::Error> {
+    use std::io::{Read, Write};
+    let io = |e| crate::Error::io(address, e);
+    let socket: std::net::SocketAddr =
+        address.parse().map_err(|e| crate::Error::InvalidRequest(format!("address {address:?}: {e}")))?;
+    let timeout = Duration::from_secs(5);
+    let mut stream = std::net::TcpStream::connect_timeout(&socket, timeout).map_err(io)?;
+    stream.set_read_timeout(Some(timeout)).map_err(io)?;
+    write!(stream, "GET /healthz HTTP/1.1\r\nhost: {address}\r\nconnection: close\r\n\r\n").map_err(io)?;
+    let mut answer = String::new();
+    stream.read_to_string(&mut answer).map_err(io)?;
+    match answer.split_whitespace().nth(1) {
+        Some("200") => Ok(()),
+        status => Err(crate::Error::Internal(format!("/healthz answered {status:?}"))),
+    }
 }
 
 /// Runs the parsed command line.
@@ -179,6 +287,10 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Localize { scene, image, intrinsics, axes } => {
             report(localize_once(&scene, &image, &intrinsics, &axes))
         }
+        Command::Eval { scene, dataset, frames, intrinsics, json, csv } => {
+            report(evaluate(EvalArgs { scene, dataset, frames, intrinsics, json, csv }))
+        }
+        Command::Health { address } => report(health(&address)),
         Command::Openapi => {
             print!("{}", crate::api::openapi::spec_json());
             ExitCode::SUCCESS

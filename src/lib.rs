@@ -12,6 +12,7 @@ pub mod compute;
 pub mod config;
 pub mod decode;
 mod error;
+pub mod eval;
 pub mod geometry;
 pub mod localize;
 pub mod metrics;

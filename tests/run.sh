@@ -42,3 +42,5 @@ echo "== cargo bench (smoke run of benches/solver.rs: prints timings, asserts no
 cargo test --locked --benches
 echo "== cargo test"
 cargo test --locked --lib --bins --tests
+echo "== cargo build --release (the Dockerfile's build step)"
+cargo build --locked --release --bin ascore

@@ -1,0 +1,115 @@
+//! The `ascore localize` and `ascore eval` commands on real shared frames, through the binary.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn manifest_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn frames_dir() -> PathBuf {
+    manifest_dir().join("../shared/data/7scenes-redkitchen/frames")
+}
+
+fn ascore(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_ascore")).args(args).output().expect("run ascore")
+}
+
+fn path(p: &std::path::Path) -> &str {
+    p.to_str().expect("UTF-8 path")
+}
+
+#[test]
+fn localize_prints_the_http_answer() {
+    let model = manifest_dir().join("models/redkitchen.onnx");
+    let image = frames_dir().join("frame-000460.color.jpg");
+    let output = ascore(&[
+        "localize",
+        "--scene",
+        path(&model),
+        "--image",
+        path(&image),
+        "--intrinsics",
+        "525,525,320,240",
+    ]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let answer: serde_json::Value = serde_json::from_slice(&output.stdout).expect("JSON answer");
+    for key in [
+        "localized",
+        "reason",
+        "world_from_camera",
+        "camera_from_world",
+        "inliers",
+        "confidence",
+        "timings_ms",
+    ] {
+        assert!(answer.get(key).is_some(), "{key}");
+    }
+}
+
+#[test]
+fn eval_writes_csv_and_json_and_counts_an_unreadable_frame() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for n in [60, 61] {
+        for suffix in ["color.jpg", "pose.txt"] {
+            let name = format!("frame-{n:06}.{suffix}");
+            std::fs::copy(frames_dir().join(&name), dir.path().join(&name)).expect("copy");
+        }
+    }
+    std::fs::write(dir.path().join("frame-000062.color.jpg"), b"not a jpeg").expect("write");
+    std::fs::copy(frames_dir().join("frame-000062.pose.txt"), dir.path().join("frame-000062.pose.txt"))
+        .expect("copy");
+    let (json, csv) = (dir.path().join("eval.json"), dir.path().join("eval.csv"));
+    let model = manifest_dir().join("models/redkitchen.onnx");
+    let output = ascore(&[
+        "eval",
+        "--scene",
+        path(&model),
+        "--dataset",
+        path(dir.path()),
+        "--json",
+        path(&json),
+        "--csv",
+        path(&csv),
+    ]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert!(stderr.contains("skipped frame-000062: error[invalid_image]"), "{stderr}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("JSON");
+    assert_eq!(report["summary"]["frames"], 3);
+    assert_eq!(report["summary"]["unreadable"], 1);
+    for key in ["localized", "median_translation_cm", "median_rotation_deg", "pct_5cm_5deg", "pct_10cm_5deg"]
+    {
+        assert!(report["summary"].get(key).is_some(), "{key}");
+    }
+    let csv = std::fs::read_to_string(&csv).expect("csv");
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 4);
+    assert!(lines[0].starts_with("frame,translation_cm,rotation_deg,inliers"));
+    assert_eq!(lines[1].split(',').count(), lines[0].split(',').count());
+}
+
+#[test]
+fn eval_refuses_bad_datasets_with_a_message_and_a_failing_exit_code() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let model = manifest_dir().join("models/redkitchen.onnx");
+    let empty = ascore(&["eval", "--scene", path(&model), "--dataset", path(dir.path())]);
+    assert!(!empty.status.success());
+    assert!(String::from_utf8_lossy(&empty.stderr).contains("error[invalid_file_format]"));
+    std::fs::copy(frames_dir().join("frame-000060.color.jpg"), dir.path().join("frame-000060.color.jpg"))
+        .expect("copy");
+    let no_pose = ascore(&["eval", "--scene", path(&model), "--dataset", path(dir.path())]);
+    assert!(!no_pose.status.success());
+    assert!(String::from_utf8_lossy(&no_pose.stderr).contains("no pose file"));
+    let bad_intrinsics = ascore(&[
+        "eval",
+        "--scene",
+        path(&model),
+        "--dataset",
+        path(dir.path()),
+        "--intrinsics",
+        "0,525,320,240",
+    ]);
+    assert!(String::from_utf8_lossy(&bad_intrinsics.stderr).contains("error[invalid_intrinsics]"));
+}
