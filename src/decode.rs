@@ -90,4 +90,35 @@ mod tests {
         let gif = b"GIF89a\x01\x00\x01\x00\x00\x00\x00;";
         assert!(decode_image(gif, 1 << 20).expect_err("gif").to_string().contains("not supported"));
     }
+
+    /// Regression: the JPEG decoder filled a cut file with grey and reported success, so a truncated upload
+    /// was localized instead of refused.
+    #[test]
+    fn truncated_jpeg_is_refused_not_filled_with_grey() {
+        let mut jpeg = Vec::new();
+        GrayImage::from_fn(64, 48, |x, y| Luma([(x * 4 + y) as u8]))
+            .write_to(&mut Cursor::new(&mut jpeg), ImageFormat::Jpeg)
+            .expect("encode");
+        assert!(decode_image(&jpeg, 1 << 20).is_ok());
+        let error = decode_image(&jpeg[..jpeg.len() * 2 / 3], 1 << 20).expect_err("truncated");
+        assert!(error.to_string().contains("truncated"), "{error}");
+    }
+
+    #[test]
+    fn exif_orientation_is_applied() {
+        let mut jpeg = Vec::new();
+        GrayImage::from_pixel(64, 48, Luma([100]))
+            .write_to(&mut Cursor::new(&mut jpeg), ImageFormat::Jpeg)
+            .expect("encode");
+        // APP1 "Exif" with a big-endian TIFF header and one IFD entry: Orientation (0x0112), SHORT, 6 (rotate
+        // 90 degrees clockwise to display).
+        let tiff: [u8; 26] =
+            [b'M', b'M', 0, 42, 0, 0, 0, 8, 0, 1, 0x01, 0x12, 0, 3, 0, 0, 0, 1, 0, 6, 0, 0, 0, 0, 0, 0];
+        let mut app1 = vec![0xFF, 0xE1, 0, (2 + 6 + tiff.len()) as u8];
+        app1.extend_from_slice(b"Exif\0\0");
+        app1.extend_from_slice(&tiff);
+        let with_exif: Vec<u8> = jpeg[..2].iter().chain(&app1).chain(&jpeg[2..]).copied().collect();
+        let image = decode_image(&with_exif, 1 << 20).expect("decodes");
+        assert_eq!((image.width(), image.height()), (48, 64), "rotated to display orientation");
+    }
 }

@@ -839,3 +839,43 @@ fn json_body_with_base64_image_and_opengl_axes() {
     let flip = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
     assert!((r_cv * flip - r_gl).norm() < 1e-6);
 }
+
+#[test]
+fn shutdown_drains_a_query_in_flight() {
+    use base64::Engine;
+    let mut server = Server::start(RawConfig::default());
+    assert_eq!(register(&http_client(), &server, DEMO_SCENE, demo_model()).status().as_u16(), 201);
+    let (jpeg, _) = frame(60);
+    let body = serde_json::json!({
+        "image_base64": base64::engine::general_purpose::STANDARD.encode(&jpeg),
+        "fx": 525.0, "fy": 525.0, "cx": 320.0, "cy": 240.0,
+    })
+    .to_string()
+    .into_bytes();
+    // The body arrives in 10 pieces over about a second, so the query is in flight when shutdown begins.
+    struct Pieces(Vec<u8>, usize);
+    impl Read for Pieces {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            if self.1 >= self.0.len() {
+                return Ok(0);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+            let n = (self.0.len() / 10 + 1).min(self.0.len() - self.1).min(buf.len());
+            buf[..n].copy_from_slice(&self.0[self.1..self.1 + n]);
+            self.1 += n;
+            Ok(n)
+        }
+    }
+    let url = server.url(&format!("/v1/scenes/{DEMO_SCENE}/localize"));
+    let query = std::thread::spawn(move || {
+        let body = reqwest::blocking::Body::new(Pieces(body, 0));
+        let response = http_client().post(url).header("content-type", "application/json").body(body).send();
+        response.map(|r| r.status().as_u16())
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    let address = server.address;
+    drop(server.stop.take());
+    server.thread.take().expect("server thread").join().expect("server stopped cleanly");
+    assert_eq!(query.join().expect("query thread").expect("answered"), 200, "the in-flight query finished");
+    assert!(std::net::TcpStream::connect(address).is_err(), "no longer accepting connections");
+}
