@@ -1,4 +1,4 @@
-"""The `ascore-train` command: prepare | train | export | evaluate.
+"""The `ascore-train` command: prepare | train | export | evaluate | golden.
 
 This module owns argument parsing and the error boundary: an `AscoreError` (bad input) is printed as one line
 "ascore-train: error: ..." on stderr with exit status 2, never as a traceback.
@@ -83,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--threshold-px", type=float, default=10.0)
     evaluate.add_argument("--min-inliers", type=int, default=10)
     evaluate.add_argument("--threads", type=int)
+
+    golden = commands.add_parser("golden", help="write the golden input and output tensors for the server's tests")
+    golden.add_argument("--model", required=True, help="an exported .onnx scene model")
+    golden.add_argument("--image", required=True, help="a real frame")
+    golden.add_argument("--out", required=True, help="folder for <frame>.input.png and <frame>.golden.json")
     return parser
 
 
@@ -130,6 +135,11 @@ def _run(args) -> int:
         )
         write_report(report, args.json)
         print(json.dumps(report["summary"], indent=2))
+        return 0
+    if args.command == "golden":
+        from .golden import write_golden
+
+        print(write_golden(args.model, args.image, args.out))
         return 0
     raise AssertionError(args.command)
 
