@@ -59,21 +59,33 @@ enum Command {
         /// The scene: an ONNX file with its contract.
         #[arg(long)]
         scene: PathBuf,
-        /// Dataset folder (flat 7-Scenes layout: frame-XXXXXX.color.jpg + .pose.txt, or a frames/ subfolder).
+        /// Dataset folder: original 7-Scenes (seq-XX + split files), flat frames, or DSAC*/ACE layout.
         #[arg(long)]
         dataset: PathBuf,
-        /// Frame numbers: `0-99,200-239,512` (default all).
+        /// Which part: test, train or all (7-Scenes split files, DSAC*/ACE train/ and test/ folders).
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// Frame numbers: `0-99,200-239,512` (default all of the split).
         #[arg(long)]
         frames: Option<String>,
-        /// fx,fy,cx,cy of the images in pixels (default 7-Scenes colour: 525,525,320,240).
-        #[arg(long, value_delimiter = ',', default_values_t = [525.0, 525.0, 320.0, 240.0])]
-        intrinsics: Vec<f64>,
+        /// fx,fy,cx,cy of every image in pixels (default: the dataset's own; 525,525,320,240 for 7-Scenes).
+        #[arg(long, value_delimiter = ',')]
+        intrinsics: Option<Vec<f64>>,
+        /// Inclusive thresholds (error <= X, A-SCoRe's code) instead of strict ones (error < X, DSAC*/ACE).
+        #[arg(long)]
+        inclusive: bool,
         /// Write the summary and per-frame results as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
         /// Write the per-frame CSV.
         #[arg(long)]
         csv: Option<PathBuf>,
+        /// Write positions.svg (camera centres from above) and cumulative.svg (error curves) into this folder.
+        #[arg(long)]
+        plots: Option<PathBuf>,
+        /// Compare with the trainer's `ascore-train evaluate --json` report on the same model and frames.
+        #[arg(long)]
+        compare: Option<PathBuf>,
     },
     /// Probes a running server's /healthz (exit 0 when it answers 200); the container health check.
     Health {
@@ -208,53 +220,122 @@ fn write_file(path: &Path, text: &str) -> Result<(), crate::Error> {
 struct EvalArgs {
     scene: PathBuf,
     dataset: PathBuf,
+    split: String,
     frames: Option<String>,
-    intrinsics: Vec<f64>,
+    intrinsics: Option<Vec<f64>>,
+    inclusive: bool,
     json: Option<PathBuf>,
     csv: Option<PathBuf>,
+    plots: Option<PathBuf>,
+    compare: Option<PathBuf>,
+}
+
+fn print_summary(title: &str, s: &crate::eval::Summary) {
+    let cell = |v: Option<f64>| v.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
+    println!(
+        "{title:<9} {:>6} {:>9} {:>9} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8} {:>8}",
+        s.frames,
+        cell(s.median_translation_cm),
+        cell(s.median_rotation_deg),
+        format!("{:.1}", s.pct_5cm_5deg),
+        format!("{:.1}", s.pct_2cm_2deg),
+        format!("{:.1}", s.pct_10cm_5deg),
+        format!("{:.1}", s.pct_1cm_1deg),
+        format!("{:.1}", s.pct_not_localized),
+        cell(s.median_ms),
+        cell(s.p95_ms),
+    );
 }
 
 fn evaluate(args: EvalArgs) -> Result<(), crate::Error> {
-    use crate::eval::{csv, evaluate_frame, flat_frames, parse_frame_list, summarise};
-    let camera = camera_from(&args.intrinsics)?;
-    let selection = args.frames.as_deref().map(parse_frame_list).transpose()?;
-    let frames = flat_frames(&args.dataset, selection.as_deref())?;
+    use crate::eval::{
+        Split, Thresholds, compare, csv, evaluate_frame, open_dataset, parse_frame_list, select, summarise,
+    };
+    let camera = args.intrinsics.as_deref().map(camera_from).transpose()?;
+    let split = match args.split.as_str() {
+        "test" => Split::Test,
+        "train" => Split::Train,
+        "all" => Split::All,
+        other => {
+            return Err(crate::Error::InvalidRequest(format!(
+                "--split {other:?}: expected test, train or all"
+            )));
+        }
+    };
+    let thresholds = if args.inclusive { Thresholds::Inclusive } else { Thresholds::Strict };
+    let trainer_report = args
+        .compare
+        .as_deref()
+        .map(|path| {
+            let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, e))?;
+            serde_json::from_str::<serde_json::Value>(&text)
+                .map_err(|e| crate::Error::format(path, e.to_string()))
+        })
+        .transpose()?;
+    let (layout, mut frames) = open_dataset(&args.dataset, split)?;
+    if let Some(list) = args.frames.as_deref() {
+        frames = select(frames, &parse_frame_list(list)?)?;
+    }
     let bytes = std::fs::read(&args.scene).map_err(|e| crate::Error::io(&args.scene, e))?;
     let model = SceneModel::from_onnx_bytes(&bytes)?;
     let config = ServeConfig::from_raw(RawConfig::default())?;
     let name = args.scene.file_stem().and_then(|s| s.to_str()).unwrap_or("scene").to_owned();
+    eprintln!("{} frames ({layout} layout) of {}", frames.len(), args.dataset.display());
     let mut results = Vec::with_capacity(frames.len());
     for (k, frame) in frames.iter().enumerate() {
-        let result = evaluate_frame(&name, &model, frame, &camera, &config.pipeline);
+        let result = evaluate_frame(&name, &model, frame, camera.as_ref(), &config.pipeline);
         if let Some(error) = &result.error {
-            eprintln!("skipped {}: {error}", frame.name);
+            eprintln!("\nskipped {}: {error}", frame.name);
         }
         results.push(result);
-        if (k + 1) % 10 == 0 || k + 1 == frames.len() {
-            eprint!("\reval: {}/{} frames", k + 1, frames.len());
-        }
+        eprint!("\reval: {}/{} frames", k + 1, frames.len());
     }
     eprintln!();
-    let summary = summarise(&results);
-    let cell = |v: Option<f64>| v.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
-    println!("frames {}  localized {}  unreadable {}", summary.frames, summary.localized, summary.unreadable);
+    let summary = summarise(&results, thresholds);
     println!(
-        "median {} cm / {} deg | 5cm/5deg {:.1} % | 2cm/2deg {:.1} % | 10cm/5deg {:.1} % | 1cm/1deg {:.1} % | not localized {:.1} %",
-        cell(summary.median_translation_cm),
-        cell(summary.median_rotation_deg),
-        summary.pct_5cm_5deg,
-        summary.pct_2cm_2deg,
-        summary.pct_10cm_5deg,
-        summary.pct_1cm_1deg,
-        summary.pct_not_localized
+        "{:<9} {:>6} {:>9} {:>9} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8} {:>8}",
+        "",
+        "frames",
+        "median cm",
+        "deg",
+        "5cm/5d %",
+        "2cm/2d %",
+        "10cm/5d %",
+        "1cm/1d %",
+        "lost %",
+        "ms",
+        "p95 ms"
     );
-    println!("time median {} ms, p95 {} ms", cell(summary.median_ms), cell(summary.p95_ms));
-    println!("({})", summary.definitions);
+    print_summary("ascore", &summary);
+    let comparison =
+        trainer_report.as_ref().map(|report| compare(&results, report, thresholds)).transpose()?;
+    if let Some(c) = &comparison {
+        print_summary("ours", &c.ours);
+        print_summary("trainer", &c.trainer);
+        if let Some(speedup) = c.speedup {
+            println!(
+                "on the {} shared frames the served pipeline (decode to pose) takes {:.1} ms, the trainer's ONNX Runtime + \
+                 PoseLib (inference + PnP only) {:.1} ms: {speedup:.2}x",
+                c.frames,
+                c.our_median_ms.unwrap_or(f64::NAN),
+                c.trainer_median_ms.unwrap_or(f64::NAN)
+            );
+        }
+    }
+    println!("{} unreadable; {}", summary.unreadable, summary.definitions);
     if let Some(path) = &args.csv {
         write_file(path, &csv(&results))?;
     }
+    if let Some(dir) = &args.plots {
+        std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
+        crate::eval::plots::positions_svg(&results, &dir.join("positions.svg"))?;
+        crate::eval::plots::cumulative_svg(&results, &dir.join("cumulative.svg"))?;
+    }
     if let Some(path) = &args.json {
-        let report = serde_json::json!({"model": args.scene, "summary": summary, "frames": results});
+        let report = serde_json::json!({
+            "model": args.scene, "dataset": args.dataset, "layout": layout, "summary": summary,
+            "comparison": comparison, "frames": results,
+        });
         write_file(path, &(serde_json::to_string_pretty(&report).unwrap_or_default() + "\n"))?;
     }
     Ok(())
@@ -287,8 +368,19 @@ pub fn run(cli: Cli) -> ExitCode {
         Command::Localize { scene, image, intrinsics, axes } => {
             report(localize_once(&scene, &image, &intrinsics, &axes))
         }
-        Command::Eval { scene, dataset, frames, intrinsics, json, csv } => {
-            report(evaluate(EvalArgs { scene, dataset, frames, intrinsics, json, csv }))
+        Command::Eval { scene, dataset, split, frames, intrinsics, inclusive, json, csv, plots, compare } => {
+            report(evaluate(EvalArgs {
+                scene,
+                dataset,
+                split,
+                frames,
+                intrinsics,
+                inclusive,
+                json,
+                csv,
+                plots,
+                compare,
+            }))
         }
         Command::Health { address } => report(health(&address)),
         Command::Openapi => {

@@ -59,7 +59,17 @@ fn eval_writes_csv_and_json_and_counts_an_unreadable_frame() {
     std::fs::write(dir.path().join("frame-000062.color.jpg"), b"not a jpeg").expect("write");
     std::fs::copy(frames_dir().join("frame-000062.pose.txt"), dir.path().join("frame-000062.pose.txt"))
         .expect("copy");
-    let (json, csv) = (dir.path().join("eval.json"), dir.path().join("eval.csv"));
+    let (json, csv, plots) =
+        (dir.path().join("eval.json"), dir.path().join("eval.csv"), dir.path().join("plots"));
+    // A trainer report in `ascore-train evaluate`'s format for the same frames (values made up: this checks the
+    // matching and the arithmetic; README has the real comparison).
+    let trainer = dir.path().join("trainer.json");
+    let frame = |name: &str, cm: f64| {
+        serde_json::json!({"frame": name, "localized": true, "translation_cm": cm, "rotation_deg": 1.0, "inliers": 50,
+                           "inference_ms": 10.0, "pnp_ms": 30.0})
+    };
+    let report = serde_json::json!({"frames": [frame("frame-000060", 3.0), frame("frame-000061", 7.0), frame("frame-999999", 1.0)]});
+    std::fs::write(&trainer, report.to_string()).expect("write");
     let model = manifest_dir().join("models/redkitchen.onnx");
     let output = ascore(&[
         "eval",
@@ -71,6 +81,10 @@ fn eval_writes_csv_and_json_and_counts_an_unreadable_frame() {
         path(&json),
         "--csv",
         path(&csv),
+        "--plots",
+        path(&plots),
+        "--compare",
+        path(&trainer),
     ]);
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "{stderr}");
@@ -79,6 +93,16 @@ fn eval_writes_csv_and_json_and_counts_an_unreadable_frame() {
         serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("JSON");
     assert_eq!(report["summary"]["frames"], 3);
     assert_eq!(report["summary"]["unreadable"], 1);
+    assert_eq!(report["comparison"]["frames"], 2, "the two readable frames the trainer report also has");
+    assert_eq!(report["comparison"]["trainer"]["median_translation_cm"], 7.0);
+    assert_eq!(report["comparison"]["trainer_median_ms"], 40.0);
+    for picture in ["positions.svg", "cumulative.svg"] {
+        let svg = std::fs::read_to_string(plots.join(picture)).expect("picture written");
+        assert!(
+            svg.starts_with("<svg") && (svg.contains("<circle") || svg.contains("<polyline")),
+            "{picture}"
+        );
+    }
     for key in ["localized", "median_translation_cm", "median_rotation_deg", "pct_5cm_5deg", "pct_10cm_5deg"]
     {
         assert!(report["summary"].get(key).is_some(), "{key}");

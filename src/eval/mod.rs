@@ -2,13 +2,15 @@
 //! [`crate::localize::localize`] in process, compare with the true poses, summarise with the DSAC*/ACE
 //! definitions (the same keys as the trainer's `evaluate`).
 //!
-//! Layouts: a flat folder of `frame-XXXXXX.color.{jpg,png}` with `frame-XXXXXX.pose.txt` (4x4 camera-to-world,
-//! metres, OpenCV axes), also inside a `frames/` subfolder, as in ../shared/data/7scenes-redkitchen.
-//! Errors: translation = distance between camera centres (cm); rotation = angle of R_est R_gt^T on the nearest
-//! rotations (deg). Thresholds strict (t < X cm and r < Y deg); medians the upper median (sorted[n / 2]); a frame
+//! Layouts in [`dataset`]; pictures in [`plots`]. Errors: translation = distance between camera centres (cm);
+//! rotation = angle of R_est R_gt^T on the nearest rotations (deg). Thresholds strict (t < X cm and r < Y deg,
+//! DSAC*/ACE) or, on request, inclusive (<=, A-SCoRe's code); medians the upper median (sorted[n / 2]); a frame
 //! that is not localized counts as an infinite error. One unreadable frame is reported and counted, not fatal.
 
-use std::path::{Path, PathBuf};
+pub mod dataset;
+pub mod plots;
+
+use std::path::Path;
 
 use nalgebra::{Matrix3, Matrix4, Rotation3, Vector3};
 use serde::Serialize;
@@ -18,16 +20,7 @@ use crate::geometry::Camera;
 use crate::localize::{Localization, LocalizeOptions, PipelineConfig, localize};
 use crate::model::SceneModel;
 
-/// One frame of a dataset.
-#[derive(Debug, Clone)]
-pub struct EvalFrame {
-    /// `frame-XXXXXX`.
-    pub name: String,
-    /// The colour image.
-    pub image: PathBuf,
-    /// The pose file.
-    pub pose: PathBuf,
-}
+pub use dataset::{EvalFrame, Split, open_dataset};
 
 /// Per-frame result.
 #[derive(Debug, Clone, Serialize)]
@@ -48,39 +41,41 @@ pub struct FrameResult {
     pub confidence: f64,
     /// Pipeline time in ms.
     pub ms: f64,
+    /// True camera centre (world, m), when the pose file was read.
+    pub true_center: Option<[f64; 3]>,
+    /// Estimated camera centre, when localized.
+    pub estimated_center: Option<[f64; 3]>,
     /// Why the frame could not be read, when it could not.
     pub error: Option<String>,
 }
 
-/// Frames of a flat layout folder (or its `frames/` subfolder), sorted by name, filtered by `selection`
-/// (frame numbers) when given.
-pub fn flat_frames(root: &Path, selection: Option<&[usize]>) -> Result<Vec<EvalFrame>, Error> {
-    let dir = if root.join("frames").is_dir() { root.join("frames") } else { root.to_path_buf() };
-    let entries = std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))?;
-    let mut frames = Vec::new();
-    for entry in entries {
-        let path = entry.map_err(|e| Error::io(&dir, e))?.path();
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
-        let Some(stem) = name.strip_suffix(".color.jpg").or_else(|| name.strip_suffix(".color.png")) else {
-            continue;
-        };
-        let number: Option<usize> = stem.strip_prefix("frame-").and_then(|n| n.parse().ok());
-        if let (Some(selection), Some(number)) = (selection, number)
-            && !selection.contains(&number)
-        {
-            continue;
+/// How a threshold is compared.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Thresholds {
+    /// `error < threshold` (DSAC*, ACE).
+    Strict,
+    /// `error <= threshold` (A-SCoRe's evaluation code).
+    Inclusive,
+}
+
+impl Thresholds {
+    fn within(self, error: f64, threshold: f64) -> bool {
+        match self {
+            Thresholds::Strict => error < threshold,
+            Thresholds::Inclusive => error <= threshold,
         }
-        let pose = dir.join(format!("{stem}.pose.txt"));
-        if !pose.is_file() {
-            return Err(Error::format(&path, format!("no pose file {}", pose.display())));
-        }
-        frames.push(EvalFrame { name: stem.to_owned(), image: path, pose });
     }
-    if frames.is_empty() {
-        return Err(Error::format(&dir, "no frame-XXXXXX.color.{jpg,png} files (flat 7-Scenes layout)"));
+}
+
+/// Keeps the frames whose number is in `numbers`.
+pub fn select(frames: Vec<EvalFrame>, numbers: &[usize]) -> Result<Vec<EvalFrame>, Error> {
+    let chosen: Vec<EvalFrame> =
+        frames.into_iter().filter(|f| f.index.is_some_and(|i| numbers.contains(&i))).collect();
+    if chosen.is_empty() {
+        return Err(Error::InvalidRequest("--frames selects no frame of the dataset".into()));
     }
-    frames.sort_by(|a, b| a.name.cmp(&b.name));
-    Ok(frames)
+    Ok(chosen)
 }
 
 /// Parses `0-99,200-239,512` into frame numbers.
@@ -157,6 +152,8 @@ pub struct Summary {
     pub median_ms: Option<f64>,
     /// 95th percentile pipeline time (ms).
     pub p95_ms: Option<f64>,
+    /// Strict or inclusive thresholds.
+    pub thresholds: Thresholds,
     /// The definitions used.
     pub definitions: String,
 }
@@ -170,13 +167,16 @@ fn upper_median(mut values: Vec<f64>) -> Option<f64> {
 }
 
 /// Summarises per-frame results (definitions in the module doc).
-pub fn summarise(results: &[FrameResult]) -> Summary {
+pub fn summarise(results: &[FrameResult], thresholds: Thresholds) -> Summary {
     let n = results.len();
     let err = |f: &FrameResult| {
         (f.translation_cm.unwrap_or(f64::INFINITY), f.rotation_deg.unwrap_or(f64::INFINITY))
     };
     let pct = |cm: f64, deg: f64| {
-        let hits = results.iter().filter(|f| f.localized && err(f).0 < cm && err(f).1 < deg).count();
+        let hits = results
+            .iter()
+            .filter(|f| f.localized && thresholds.within(err(f).0, cm) && thresholds.within(err(f).1, deg))
+            .count();
         if n == 0 { 0.0 } else { 100.0 * hits as f64 / n as f64 }
     };
     let mut times: Vec<f64> = results.iter().filter(|f| f.error.is_none()).map(|f| f.ms).collect();
@@ -194,10 +194,17 @@ pub fn summarise(results: &[FrameResult]) -> Summary {
         pct_1cm_1deg: pct(1.0, 1.0),
         pct_not_localized: if n == 0 { 0.0 } else { 100.0 * (n - localized) as f64 / n as f64 },
         median_ms: times.get(times.len() / 2).copied(),
-        p95_ms: (!times.is_empty()).then(|| times[((times.len() as f64 * 0.95).ceil() as usize).clamp(1, times.len()) - 1]),
-        definitions: "DSAC*/ACE: strict thresholds (t < X cm and r < Y deg), upper median (sorted[n//2]); frames that \
-                      are not localized count as infinite error; median null when more than half are not localized"
-            .into(),
+        p95_ms: (!times.is_empty())
+            .then(|| times[((times.len() as f64 * 0.95).ceil() as usize).clamp(1, times.len()) - 1]),
+        thresholds,
+        definitions: format!(
+            "{}; upper median (sorted[n//2]); frames that are not localized count as infinite error; median null \
+             when more than half are not localized",
+            match thresholds {
+                Thresholds::Strict => "DSAC*/ACE: strict thresholds (t < X cm and r < Y deg)",
+                Thresholds::Inclusive => "A-SCoRe: inclusive thresholds (t <= X cm and r <= Y deg)",
+            }
+        ),
     }
 }
 
@@ -206,9 +213,10 @@ pub fn evaluate_frame(
     scene_name: &str,
     model: &SceneModel,
     frame: &EvalFrame,
-    camera: &Camera,
+    camera: Option<&Camera>,
     config: &PipelineConfig,
 ) -> FrameResult {
+    let camera = camera.unwrap_or(&frame.camera);
     let mut result = FrameResult {
         frame: frame.name.clone(),
         localized: false,
@@ -218,6 +226,8 @@ pub fn evaluate_frame(
         inlier_ratio: 0.0,
         confidence: 0.0,
         ms: 0.0,
+        true_center: None,
+        estimated_center: None,
         error: None,
     };
     let outcome = read_pose(&frame.pose).and_then(|gt| {
@@ -232,6 +242,8 @@ pub fn evaluate_frame(
             result.inlier_ratio = answer.inlier_ratio;
             result.confidence = answer.confidence;
             result.ms = answer.timings_ms.total;
+            result.true_center = Some([gt[(0, 3)], gt[(1, 3)], gt[(2, 3)]]);
+            result.estimated_center = answer.camera_center;
             if let Some((cm, deg)) = pose_errors(&answer, &gt) {
                 result.translation_cm = Some(cm);
                 result.rotation_deg = Some(deg);
@@ -265,6 +277,77 @@ pub fn csv(results: &[FrameResult]) -> String {
     out
 }
 
+/// The served pipeline against the trainer's Python `evaluate` on the same model and frames.
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    /// Frames present in both reports.
+    pub frames: usize,
+    /// Our summary over those frames.
+    pub ours: Summary,
+    /// The trainer's summary over those frames, recomputed with the same definitions.
+    pub trainer: Summary,
+    /// Our median pipeline time (decode to pose), ms.
+    pub our_median_ms: Option<f64>,
+    /// The trainer's median of inference + PnP (its decode and preprocessing are not timed), ms.
+    pub trainer_median_ms: Option<f64>,
+    /// `trainer_median_ms / our_median_ms`: how many times faster the served pipeline is.
+    pub speedup: Option<f64>,
+}
+
+/// Compares per-frame results with a trainer `evaluate` report (its JSON), matching frames by name.
+pub fn compare(
+    results: &[FrameResult],
+    trainer: &serde_json::Value,
+    thresholds: Thresholds,
+) -> Result<Comparison, Error> {
+    let theirs = trainer["frames"]
+        .as_array()
+        .ok_or_else(|| Error::InvalidRequest("trainer report has no frames".into()))?;
+    let by_name: std::collections::HashMap<&str, &serde_json::Value> =
+        theirs.iter().filter_map(|f| f["frame"].as_str().map(|n| (n, f))).collect();
+    let mut ours = Vec::new();
+    let mut trainer_results = Vec::new();
+    let mut trainer_ms = Vec::new();
+    for result in results.iter().filter(|r| r.error.is_none()) {
+        let Some(frame) = by_name.get(result.frame.as_str()) else { continue };
+        ours.push(result.clone());
+        let ms = frame["inference_ms"].as_f64().unwrap_or(0.0) + frame["pnp_ms"].as_f64().unwrap_or(0.0);
+        trainer_ms.push(ms);
+        trainer_results.push(FrameResult {
+            frame: result.frame.clone(),
+            localized: frame["localized"].as_bool().unwrap_or(false),
+            translation_cm: frame["translation_cm"].as_f64(),
+            rotation_deg: frame["rotation_deg"].as_f64(),
+            inliers: frame["inliers"].as_u64().unwrap_or(0) as usize,
+            inlier_ratio: 0.0,
+            confidence: 0.0,
+            ms,
+            true_center: None,
+            estimated_center: None,
+            error: None,
+        });
+    }
+    if ours.is_empty() {
+        return Err(Error::InvalidRequest(
+            "the trainer report shares no frame name with this evaluation".into(),
+        ));
+    }
+    let (ours_summary, trainer_summary) =
+        (summarise(&ours, thresholds), summarise(&trainer_results, thresholds));
+    let speedup = match (ours_summary.median_ms, trainer_summary.median_ms) {
+        (Some(a), Some(b)) if a > 0.0 => Some(b / a),
+        _ => None,
+    };
+    Ok(Comparison {
+        frames: ours.len(),
+        our_median_ms: ours_summary.median_ms,
+        trainer_median_ms: trainer_summary.median_ms,
+        ours: ours_summary,
+        trainer: trainer_summary,
+        speedup,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -279,6 +362,8 @@ mod tests {
             inlier_ratio: 0.5,
             confidence: 0.5,
             ms: 10.0,
+            true_center: None,
+            estimated_center: None,
             error: None,
         }
     }
@@ -291,7 +376,7 @@ mod tests {
             result(Some(3.0), Some(4.0)),
             result(None, None),
         ];
-        let s = summarise(&results);
+        let s = summarise(&results, Thresholds::Strict);
         assert_eq!((s.frames, s.localized), (4, 3));
         assert_eq!(s.median_translation_cm, Some(5.0), "upper median of 1, 3, 5, inf");
         assert_eq!(s.median_rotation_deg, Some(4.0));
@@ -300,7 +385,9 @@ mod tests {
             (50.0, 25.0, 75.0, 25.0)
         );
         let mostly_lost = [result(None, None), result(None, None), result(Some(1.0), Some(1.0))];
-        assert_eq!(summarise(&mostly_lost).median_translation_cm, None);
+        assert_eq!(summarise(&mostly_lost, Thresholds::Strict).median_translation_cm, None);
+        let inclusive = summarise(&results, Thresholds::Inclusive);
+        assert!((inclusive.pct_5cm_5deg - 75.0).abs() < 1e-12, "exactly 5 cm counts when inclusive");
     }
 
     #[test]
