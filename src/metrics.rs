@@ -138,6 +138,7 @@ impl Metrics {
 
     /// Drops every series labelled with a deleted scene, so labels stay bounded by the registered scenes.
     pub fn forget_scene(&self, scene: &str) {
+        // `remove_label_values` fails only for series that never existed (a scene never queried): nothing to do.
         for stage in STAGES {
             let _ = self.stage_seconds.remove_label_values(&[scene, stage]);
         }
