@@ -312,13 +312,12 @@ fn evaluate(args: EvalArgs) -> Result<(), crate::Error> {
     if let Some(c) = &comparison {
         print_summary("ours", &c.ours);
         print_summary("trainer", &c.trainer);
-        if let Some(speedup) = c.speedup {
+        if let (Some(ours), Some(theirs)) = (c.our_median_ms, c.trainer_median_ms) {
             println!(
-                "on the {} shared frames the served pipeline (decode to pose) takes {:.1} ms, the trainer's ONNX Runtime + \
-                 PoseLib (inference + PnP only) {:.1} ms: {speedup:.2}x",
+                "on the {} shared frames the served pipeline (decode to pose) takes {ours:.1} ms, the trainer's ONNX \
+                 Runtime + PoseLib (inference + PnP only) {theirs:.1} ms: {:.2}x the trainer's time",
                 c.frames,
-                c.our_median_ms.unwrap_or(f64::NAN),
-                c.trainer_median_ms.unwrap_or(f64::NAN)
+                ours / theirs
             );
         }
     }

@@ -290,8 +290,8 @@ pub struct Comparison {
     pub our_median_ms: Option<f64>,
     /// The trainer's median of inference + PnP (its decode and preprocessing are not timed), ms.
     pub trainer_median_ms: Option<f64>,
-    /// `trainer_median_ms / our_median_ms`: how many times faster the served pipeline is.
-    pub speedup: Option<f64>,
+    /// `our_median_ms / trainer_median_ms`: below 1 the served pipeline is faster.
+    pub time_ratio: Option<f64>,
 }
 
 /// Compares per-frame results with a trainer `evaluate` report (its JSON), matching frames by name.
@@ -334,8 +334,8 @@ pub fn compare(
     }
     let (ours_summary, trainer_summary) =
         (summarise(&ours, thresholds), summarise(&trainer_results, thresholds));
-    let speedup = match (ours_summary.median_ms, trainer_summary.median_ms) {
-        (Some(a), Some(b)) if a > 0.0 => Some(b / a),
+    let time_ratio = match (ours_summary.median_ms, trainer_summary.median_ms) {
+        (Some(a), Some(b)) if b > 0.0 => Some(a / b),
         _ => None,
     };
     Ok(Comparison {
@@ -344,7 +344,7 @@ pub fn compare(
         trainer_median_ms: trainer_summary.median_ms,
         ours: ours_summary,
         trainer: trainer_summary,
-        speedup,
+        time_ratio,
     })
 }
 
