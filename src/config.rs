@@ -12,9 +12,10 @@ use crate::Error;
 use crate::geometry::AbsolutePoseOptions;
 use crate::localize::{ConfidenceModel, PipelineConfig};
 
-/// Logistic confidence fitted on the demo scene's held-out RedKitchen frames (README, "Confidence").
+/// Logistic confidence fitted by `benches/fit_confidence.py` on `ascore eval` of the bundled demo scene over
+/// every other of its 200 held-out RedKitchen frames, checked on the other half (README, "Confidence").
 pub const DEFAULT_CONFIDENCE: ConfidenceModel =
-    ConfidenceModel { intercept: -6.0, per_log_inlier: 1.2, per_inlier_ratio: 4.0 };
+    ConfidenceModel { intercept: -6.2713, per_log_inlier: 0.6849, per_inlier_ratio: 0.5534 };
 
 /// One layer of settings; every field optional. Also the schema of the TOML file.
 #[derive(Debug, Default, Clone, Deserialize)]
