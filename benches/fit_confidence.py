@@ -18,25 +18,17 @@ import numpy as np
 
 
 def features(frames: list[dict]) -> np.ndarray:
-    return np.array(
-        [[1.0, math.log(max(f["inliers"], 1)), f["inlier_ratio"]] for f in frames]
-    )
+    return np.array([[1.0, math.log(max(f["inliers"], 1)), f["inlier_ratio"]] for f in frames])
 
 
 def labels(frames: list[dict]) -> np.ndarray:
     def correct(f: dict) -> bool:
-        return (
-            bool(f["localized"])
-            and f["translation_cm"] < 10.0
-            and f["rotation_deg"] < 5.0
-        )
+        return bool(f["localized"]) and f["translation_cm"] < 10.0 and f["rotation_deg"] < 5.0
 
     return np.array([1.0 if correct(f) else 0.0 for f in frames])
 
 
-def fit(
-    x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iterations: int = 100
-) -> np.ndarray:
+def fit(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iterations: int = 100) -> np.ndarray:
     w = np.zeros(x.shape[1])
     for _ in range(iterations):
         p = 1.0 / (1.0 + np.exp(-x @ w))
@@ -58,15 +50,11 @@ def main() -> None:
     p = 1.0 / (1.0 + np.exp(-features(check) @ w))
     y = labels(check)
     base = labels(train).mean()
-    print(
-        f"frames: {len(train)} fit, {len(check)} check; correct (10 cm / 5 deg): {labels(frames).mean():.1%}"
-    )
+    print(f"frames: {len(train)} fit, {len(check)} check; correct (10 cm / 5 deg): {labels(frames).mean():.1%}")
     print(
         f"Brier score on the check frames: {np.mean((p - y) ** 2):.4f} (constant base rate: {np.mean((base - y) ** 2):.4f})"
     )
-    print(
-        "reliability on the check frames (predicted bin: frames, mean predicted, observed):"
-    )
+    print("reliability on the check frames (predicted bin: frames, mean predicted, observed):")
     for low, high in [
         (0, 0.1),
         (0.1, 0.3),
@@ -77,13 +65,9 @@ def main() -> None:
     ]:
         mask = (p >= low) & (p < high)
         if mask.any():
-            print(
-                f"  [{low:.1f}, {min(high, 1):.1f}): {mask.sum():3d}, {p[mask].mean():.3f}, {y[mask].mean():.3f}"
-            )
+            print(f"  [{low:.1f}, {min(high, 1):.1f}): {mask.sum():3d}, {p[mask].mean():.3f}, {y[mask].mean():.3f}")
     print("\n[confidence]")
-    print(
-        f"intercept = {w[0]:.4f}\nper_log_inlier = {w[1]:.4f}\nper_inlier_ratio = {w[2]:.4f}"
-    )
+    print(f"intercept = {w[0]:.4f}\nper_log_inlier = {w[1]:.4f}\nper_inlier_ratio = {w[2]:.4f}")
 
 
 if __name__ == "__main__":
