@@ -164,7 +164,8 @@ pub struct SolverDiagnostics {
     /// Final refinement iterations.
     pub refinement_iterations: usize,
     /// Why sampling stopped: `confident`, `max_iterations`, `time_budget` or `too_few_data`.
-    pub stop_reason: String,
+    #[schema(value_type = String)]
+    pub stop_reason: StopReason,
     /// Inlier threshold in model-input pixels.
     pub threshold_px: f64,
 }
@@ -278,13 +279,7 @@ pub fn localize(
         iterations: stats.ransac.iterations,
         local_optimizations: stats.ransac.local_optimizations,
         refinement_iterations: stats.refinement_iterations,
-        stop_reason: match stats.ransac.stop {
-            StopReason::Confident => "confident",
-            StopReason::MaxIterations => "max_iterations",
-            StopReason::TimeBudget => "time_budget",
-            StopReason::TooFewData => "too_few_data",
-        }
-        .into(),
+        stop_reason: stats.ransac.stop,
         threshold_px: config.solver.ransac.threshold,
     };
     let mut answer = Localization {
@@ -325,15 +320,9 @@ pub fn localize(
             answer.confidence = config.confidence.confidence(estimate.num_inliers, estimate.inlier_ratio);
         }
         PoseOutcome::NotFound { reason, .. } => {
-            let code = if pixels.is_empty() {
-                "no_valid_coordinates".to_owned()
-            } else {
-                serde_json::to_value(reason)
-                    .ok()
-                    .and_then(|v| v.get("code").and_then(|c| c.as_str().map(str::to_owned)))
-                    .unwrap_or_else(|| "not_localized".to_owned())
-            };
-            answer.reason = Some(NotLocalizedReason { code, message: reason.to_string() });
+            // No finite coordinate at all is the network's failure, not the solver's: its own code.
+            let code = if pixels.is_empty() { "no_valid_coordinates" } else { reason.code() };
+            answer.reason = Some(NotLocalizedReason { code: code.to_owned(), message: reason.to_string() });
         }
     }
     Ok(answer)

@@ -37,9 +37,7 @@ fn frames_dir() -> PathBuf {
 fn frame(index: usize) -> (Vec<u8>, Matrix4<f64>) {
     let stem = frames_dir().join(format!("frame-{index:06}"));
     let jpeg = std::fs::read(stem.with_extension("color.jpg")).expect("shared RedKitchen frame");
-    let text = std::fs::read_to_string(stem.with_extension("pose.txt")).expect("pose");
-    let values: Vec<f64> = text.split_whitespace().map(|v| v.parse().expect("number")).collect();
-    (jpeg, Matrix4::from_row_slice(&values))
+    (jpeg, ascore::eval::read_pose(&stem.with_extension("pose.txt")).expect("pose"))
 }
 
 /// The demo's held-out query frames (README): 60-99, 260-299, ..., 860-899.

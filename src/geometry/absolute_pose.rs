@@ -207,6 +207,17 @@ pub enum NoPoseReason {
     },
 }
 
+impl NoPoseReason {
+    /// Stable snake_case code, the same as the serialised `code` tag.
+    pub fn code(&self) -> &'static str {
+        match self {
+            NoPoseReason::TooFewCorrespondences { .. } => "too_few_correspondences",
+            NoPoseReason::NoHypothesis => "no_hypothesis",
+            NoPoseReason::TooFewInliers { .. } => "too_few_inliers",
+        }
+    }
+}
+
 /// The answer for valid input: a pose, or the reason there is none.
 #[derive(Debug, Clone, PartialEq)]
 pub enum PoseOutcome {
@@ -534,4 +545,22 @@ fn dsacstar(
     stats.inlier_ratio = num_inliers as f64 / n as f64;
     stats.elapsed = start.elapsed();
     (Some(pose), stats, refinement_iterations)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn no_pose_codes_are_the_serialised_tags() {
+        let reasons = [
+            NoPoseReason::TooFewCorrespondences { available: 2, required: 4 },
+            NoPoseReason::NoHypothesis,
+            NoPoseReason::TooFewInliers { inliers: 3, required: 12 },
+        ];
+        for reason in reasons {
+            let json = serde_json::to_value(reason).expect("serialises");
+            assert_eq!(json["code"], reason.code());
+        }
+    }
 }

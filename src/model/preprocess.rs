@@ -3,6 +3,8 @@
 //! fixed size, `x/255*2-1`. The intrinsics follow the resize: K scaled by (new width / old width, new height /
 //! old height), as the trainer's `Intrinsics.resized`.
 
+use std::borrow::Cow;
+
 use image::{DynamicImage, GrayImage, imageops::FilterType};
 
 use super::Contract;
@@ -20,11 +22,17 @@ pub struct ModelInput {
 
 /// PIL's `convert("L")`: L = (19595 R + 38470 G + 7471 B + 2^15) >> 16, i.e. 0.299 R + 0.587 G + 0.114 B
 /// rounded (Pillow, libImaging/Convert.c). The image crate's own `to_luma8` uses Rec. 709 weights instead.
-fn luma_601(image: &DynamicImage) -> GrayImage {
-    if let DynamicImage::ImageLuma8(gray) = image {
-        return gray.clone();
-    }
-    let rgb = image.to_rgb8();
+/// A grayscale input is used as it is; an RGB8 one is read in place; other formats convert to RGB8 first.
+fn luma_601(image: &DynamicImage) -> Cow<'_, GrayImage> {
+    let converted;
+    let rgb = match image {
+        DynamicImage::ImageLuma8(gray) => return Cow::Borrowed(gray),
+        DynamicImage::ImageRgb8(rgb) => rgb,
+        other => {
+            converted = other.to_rgb8();
+            &converted
+        }
+    };
     let (width, height) = rgb.dimensions();
     let luma = rgb
         .pixels()
@@ -34,7 +42,9 @@ fn luma_601(image: &DynamicImage) -> GrayImage {
             ((19595 * r + 38470 * g + 7471 * b + 0x8000) >> 16) as u8
         })
         .collect();
-    GrayImage::from_raw(width, height, luma).unwrap_or_else(|| unreachable!("one luma value per pixel"))
+    Cow::Owned(
+        GrayImage::from_raw(width, height, luma).unwrap_or_else(|| unreachable!("one luma value per pixel")),
+    )
 }
 
 /// Converts `image` (already EXIF-oriented) with intrinsics `camera` (of that image) to the model's input.
@@ -45,7 +55,7 @@ pub fn preprocess(image: &DynamicImage, camera: &Camera, contract: &Contract) ->
     let resized = if (source_width, source_height) == (width, height) {
         gray
     } else {
-        image::imageops::resize(&gray, width, height, FilterType::Triangle)
+        Cow::Owned(image::imageops::resize(gray.as_ref(), width, height, FilterType::Triangle))
     };
     let image_b1hw = resized.as_raw().iter().map(|&v| f32::from(v) / 255.0 * 2.0 - 1.0).collect();
     let camera = camera
