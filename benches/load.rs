@@ -46,7 +46,7 @@ use ascore::config::{RawConfig, ServeConfig};
 use ascore::decode::decode_image;
 use ascore::geometry::Camera;
 use ascore::localize::{LocalizeOptions, localize};
-use ascore::model::{SceneModel, preprocess, set_inference_threads};
+use ascore::model::{BackendOptions, SceneModel, preprocess, set_inference_threads};
 use reqwest::blocking::{Client, multipart};
 use serde_json::{Value, json};
 
@@ -219,7 +219,8 @@ struct InProcess {
 fn run_in_process(model_bytes: &[u8], jpegs: &[Vec<u8>], camera: &Camera) -> Outcome<InProcess> {
     set_inference_threads(1);
     let started = Instant::now();
-    let model = SceneModel::from_onnx_bytes(model_bytes).map_err(|e| format!("model: {e}"))?;
+    let model = SceneModel::from_onnx_bytes(model_bytes, &BackendOptions::default())
+        .map_err(|e| format!("model: {e}"))?;
     let model_load_ms = ms(started.elapsed());
     let config = ServeConfig::from_raw(RawConfig::default()).map_err(|e| e.to_string())?;
     let pipeline = &config.pipeline;

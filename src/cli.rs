@@ -1,4 +1,5 @@
-//! The command line: `ascore serve`, `ascore localize`, `ascore openapi`, `ascore bench pnp`. Parses arguments,
+//! The command line: `ascore serve`, `ascore localize`, `ascore eval`, `ascore health`, `ascore openapi`,
+//! `ascore bench pnp`, `ascore bench inference`. Parses arguments,
 //! calls one library function per subcommand and turns its error into `error[code]: message` and an exit code.
 
 use std::path::{Path, PathBuf};
@@ -12,7 +13,7 @@ use crate::bench::pnp::{BenchMethod, PnpBenchConfig};
 use crate::config::{RawConfig, ServeConfig};
 use crate::geometry::Camera;
 use crate::localize::{AxisConvention, LocalizeOptions};
-use crate::model::SceneModel;
+use crate::model::{BackendKind, BackendOptions, SceneModel};
 
 /// A-SCoRe visual localization.
 #[derive(Debug, Parser)]
@@ -38,6 +39,9 @@ enum Command {
         /// Concurrent pipeline runs (default: CPU cores).
         #[arg(long)]
         workers: Option<usize>,
+        /// Inference runtime: tract (default) or ort (a build with `--features ort`).
+        #[arg(long)]
+        backend: Option<String>,
     },
     /// Localizes one image in process, printing the JSON answer the HTTP endpoint gives.
     Localize {
@@ -104,6 +108,36 @@ enum Command {
 
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
+    /// A scene model's inference time on one backend, alone or under concurrency; prints one JSON object.
+    Inference {
+        /// The scene model (.onnx with its contract).
+        #[arg(long)]
+        model: PathBuf,
+        /// tract or ort.
+        #[arg(long, default_value = "tract")]
+        backend: String,
+        /// Timed runs per client.
+        #[arg(long, default_value_t = 20)]
+        runs: usize,
+        /// Untimed runs per client before timing.
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// Threads per inference.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Clients at once (the server's workers).
+        #[arg(long, default_value_t = 1)]
+        concurrency: usize,
+        /// A photo to preprocess as the input (default: a fixed pseudo-random image).
+        #[arg(long)]
+        image: Option<PathBuf>,
+        /// libonnxruntime.so for --backend ort (default: ORT_DYLIB_PATH).
+        #[arg(long)]
+        ort_library: Option<PathBuf>,
+        /// Also time every tract operator kind.
+        #[arg(long)]
+        profile: bool,
+    },
     /// The PnP-RANSAC solver on pnp-case-v1 cases; one JSON line per solve (single thread).
     Pnp {
         /// Directory with manifest.json and the case files (from shared/bench/pnp/make_cases.py).
@@ -194,16 +228,26 @@ async fn shutdown_signal() {
 }
 
 fn localize_once(scene: &Path, image: &Path, intrinsics: &[f64], axes: &str) -> Result<(), crate::Error> {
+    let config = offline_config()?;
     let bytes = std::fs::read(scene).map_err(|e| crate::Error::io(scene, e))?;
-    let model = SceneModel::from_onnx_bytes(&bytes)?;
+    let model = SceneModel::from_onnx_bytes(&bytes, &config.inference)?;
     let image_bytes = std::fs::read(image).map_err(|e| crate::Error::io(image, e))?;
     let camera = camera_from(intrinsics)?;
     let options = LocalizeOptions { axes: AxisConvention::parse(axes)?, ..LocalizeOptions::default() };
-    let config = ServeConfig::from_raw(RawConfig::default())?;
     let name = scene.file_stem().and_then(|s| s.to_str()).unwrap_or("scene");
     let answer = crate::localize::localize(name, &model, &image_bytes, &camera, &options, &config.pipeline)?;
     println!("{}", serde_json::to_string_pretty(&answer).unwrap_or_default());
     Ok(())
+}
+
+/// The settings of `localize` and `eval`: the server's defaults under `ASCORE_*` variables (so the same
+/// `ASCORE_INFERENCE_BACKEND`, thresholds and limits apply as in a served query).
+fn offline_config() -> Result<ServeConfig, crate::Error> {
+    let config = ServeConfig::from_raw(RawConfig::from_env(|key| std::env::var(key).ok())?)?;
+    if config.inference.kind == BackendKind::Tract {
+        crate::model::set_inference_threads(config.inference.threads);
+    }
+    Ok(config)
 }
 
 fn camera_from(intrinsics: &[f64]) -> Result<Camera, crate::Error> {
@@ -276,9 +320,9 @@ fn evaluate(args: EvalArgs) -> Result<(), crate::Error> {
     if let Some(list) = args.frames.as_deref() {
         frames = select(frames, &parse_frame_list(list)?)?;
     }
+    let config = offline_config()?;
     let bytes = std::fs::read(&args.scene).map_err(|e| crate::Error::io(&args.scene, e))?;
-    let model = SceneModel::from_onnx_bytes(&bytes)?;
-    let config = ServeConfig::from_raw(RawConfig::default())?;
+    let model = SceneModel::from_onnx_bytes(&bytes, &config.inference)?;
     let name = args.scene.file_stem().and_then(|s| s.to_str()).unwrap_or("scene").to_owned();
     eprintln!("{} frames ({layout} layout) of {}", frames.len(), args.dataset.display());
     let mut results = Vec::with_capacity(frames.len());
@@ -361,9 +405,10 @@ fn health(address: &str) -> Result<(), crate::Error> {
 /// Runs the parsed command line.
 pub fn run(cli: Cli) -> ExitCode {
     match cli.command {
-        Command::Serve { config, listen, scenes, workers } => {
-            report(serve(config, RawConfig { listen, scenes, workers, ..RawConfig::default() }))
-        }
+        Command::Serve { config, listen, scenes, workers, backend } => report(serve(
+            config,
+            RawConfig { listen, scenes, workers, inference_backend: backend, ..RawConfig::default() },
+        )),
         Command::Localize { scene, image, intrinsics, axes } => {
             report(localize_once(&scene, &image, &intrinsics, &axes))
         }
@@ -386,6 +431,38 @@ pub fn run(cli: Cli) -> ExitCode {
             print!("{}", crate::api::openapi::spec_json());
             ExitCode::SUCCESS
         }
+        Command::Bench {
+            bench:
+                BenchCommand::Inference {
+                    model,
+                    backend,
+                    runs,
+                    warmup,
+                    threads,
+                    concurrency,
+                    image,
+                    ort_library,
+                    profile,
+                },
+        } => report((|| {
+            let config = crate::bench::inference::InferenceBenchConfig {
+                model,
+                backend: BackendOptions {
+                    kind: BackendKind::parse(&backend)?,
+                    threads,
+                    ort_library,
+                    ..BackendOptions::default()
+                },
+                runs,
+                warmup,
+                concurrency,
+                image,
+                profile,
+            };
+            let result = crate::bench::inference::run(&config)?;
+            println!("{}", serde_json::to_string(&result).unwrap_or_default());
+            Ok(())
+        })()),
         Command::Bench {
             bench: BenchCommand::Pnp { cases, out, methods, sets, limit, threshold_px, time_budget_ms, seed },
         } => {

@@ -11,6 +11,7 @@ use serde::Deserialize;
 use crate::Error;
 use crate::geometry::AbsolutePoseOptions;
 use crate::localize::{ConfidenceModel, PipelineConfig};
+use crate::model::{BackendKind, BackendOptions, Device};
 
 /// Logistic confidence fitted by `benches/fit_confidence.py` on `ascore eval` of the bundled demo scene over
 /// every other of its 200 held-out RedKitchen frames, checked on the other half (README, "Confidence").
@@ -33,8 +34,14 @@ pub struct RawConfig {
     pub workers: Option<usize>,
     /// Queries that may wait for a worker before the server answers 503 (default 16).
     pub queue_depth: Option<usize>,
-    /// Threads tract's matrix products use per inference (default 1).
+    /// Threads one inference uses (default: cores / workers, at least 1; see [`BackendOptions::threads`]).
     pub inference_threads: Option<usize>,
+    /// Inference runtime, `tract` (default) or `ort` (ONNX Runtime, cargo feature `ort`).
+    pub inference_backend: Option<String>,
+    /// `libonnxruntime.so` for the `ort` backend (default: `ORT_DYLIB_PATH`).
+    pub ort_library: Option<PathBuf>,
+    /// ONNX Runtime's device, `cpu` (default) or `cuda`.
+    pub inference_device: Option<String>,
     /// Largest localize request body in bytes (default 32 MiB).
     pub max_image_bytes: Option<usize>,
     /// Largest scene upload in bytes (default 512 MiB).
@@ -83,6 +90,9 @@ impl RawConfig {
             workers: parsed(&get, "ASCORE_WORKERS")?,
             queue_depth: parsed(&get, "ASCORE_QUEUE_DEPTH")?,
             inference_threads: parsed(&get, "ASCORE_INFERENCE_THREADS")?,
+            inference_backend: get("ASCORE_INFERENCE_BACKEND"),
+            ort_library: get("ASCORE_ORT_LIBRARY").map(PathBuf::from),
+            inference_device: get("ASCORE_INFERENCE_DEVICE"),
             max_image_bytes: parsed(&get, "ASCORE_MAX_IMAGE_BYTES")?,
             max_model_bytes: parsed(&get, "ASCORE_MAX_MODEL_BYTES")?,
             max_image_pixels: parsed(&get, "ASCORE_MAX_IMAGE_PIXELS")?,
@@ -105,6 +115,9 @@ impl RawConfig {
             workers: over.workers.or(self.workers),
             queue_depth: over.queue_depth.or(self.queue_depth),
             inference_threads: over.inference_threads.or(self.inference_threads),
+            inference_backend: over.inference_backend.or(self.inference_backend),
+            ort_library: over.ort_library.or(self.ort_library),
+            inference_device: over.inference_device.or(self.inference_device),
             max_image_bytes: over.max_image_bytes.or(self.max_image_bytes),
             max_model_bytes: over.max_model_bytes.or(self.max_model_bytes),
             max_image_pixels: over.max_image_pixels.or(self.max_image_pixels),
@@ -133,8 +146,8 @@ pub struct ServeConfig {
     pub workers: usize,
     /// Waiting queries before 503.
     pub queue_depth: usize,
-    /// tract threads per inference.
-    pub inference_threads: usize,
+    /// The inference runtime and its threads (`threads` per inference, `sessions` = `workers`).
+    pub inference: BackendOptions,
     /// Localize body limit in bytes.
     pub max_image_bytes: usize,
     /// Scene upload limit in bytes.
@@ -188,6 +201,7 @@ impl ServeConfig {
         solver.min_inliers = positive(raw.min_inliers.unwrap_or(10), "min_inliers")?;
         solver.validate().map_err(|e| Error::Config(e.to_string()))?;
         let confidence = raw.confidence.unwrap_or(DEFAULT_CONFIDENCE);
+        let workers = positive(raw.workers.unwrap_or(cores), "workers")?;
         if ![confidence.intercept, confidence.per_log_inlier, confidence.per_inlier_ratio]
             .iter()
             .all(|v| v.is_finite())
@@ -199,9 +213,26 @@ impl ServeConfig {
             scenes_dir: raw.scenes.unwrap_or_else(|| PathBuf::from("models")),
             admin_token: token(raw.admin_token, "admin_token (ASCORE_ADMIN_TOKEN)")?,
             query_token: token(raw.query_token, "query_token (ASCORE_QUERY_TOKEN)")?,
-            workers: positive(raw.workers.unwrap_or(cores), "workers")?,
+            workers,
             queue_depth: raw.queue_depth.unwrap_or(16),
-            inference_threads: positive(raw.inference_threads.unwrap_or(1), "inference_threads")?,
+            inference: BackendOptions {
+                kind: BackendKind::parse(raw.inference_backend.as_deref().unwrap_or("tract"))?,
+                // By default the cores are shared out: `workers` queries at once, each using cores / workers
+                // threads (1 with the default workers = cores).
+                threads: positive(
+                    raw.inference_threads.unwrap_or((cores / workers).max(1)),
+                    "inference_threads",
+                )?,
+                sessions: workers,
+                ort_library: raw.ort_library,
+                device: match raw.inference_device.as_deref().unwrap_or("cpu") {
+                    "cpu" => Device::Cpu,
+                    "cuda" => Device::Cuda,
+                    other => {
+                        return Err(Error::Config(format!("inference_device {other:?}: use cpu or cuda")));
+                    }
+                },
+            },
             max_image_bytes: positive(raw.max_image_bytes.unwrap_or(32 << 20), "max_image_bytes")?,
             max_model_bytes: positive(raw.max_model_bytes.unwrap_or(512 << 20), "max_model_bytes")?,
             request_timeout: Duration::from_millis(positive(
@@ -234,6 +265,18 @@ mod tests {
         assert_eq!(config.scenes_dir, PathBuf::from("scenes"));
         assert_eq!(config.admin_token, None);
         assert_eq!(config.pipeline.solver.min_inliers, 10);
+        assert_eq!(config.inference.kind, BackendKind::Tract);
+        let file: RawConfig =
+            toml::from_str("workers = 1\ninference_backend = \"ort\"\ninference_device = \"cuda\"")
+                .expect("toml");
+        let config = ServeConfig::from_raw(file).expect("valid");
+        assert_eq!((config.inference.kind, config.inference.device), (BackendKind::Ort, Device::Cuda));
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        assert_eq!(
+            (config.inference.threads, config.inference.sessions),
+            (cores, 1),
+            "one worker gets every core"
+        );
     }
 
     #[test]
@@ -243,6 +286,8 @@ mod tests {
             RawConfig { workers: Some(0), ..RawConfig::default() },
             RawConfig { admin_token: Some("short".into()), ..RawConfig::default() },
             RawConfig { ransac_threshold_px: Some(f64::NAN), ..RawConfig::default() },
+            RawConfig { inference_backend: Some("onnx".into()), ..RawConfig::default() },
+            RawConfig { inference_device: Some("gpu".into()), ..RawConfig::default() },
         ];
         for raw in bad {
             assert_eq!(ServeConfig::from_raw(raw).expect_err("invalid").code(), "invalid_config");

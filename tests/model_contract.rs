@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use ascore::decode::decode_image;
 use ascore::geometry::Camera;
-use ascore::model::{SceneModel, preprocess};
+use ascore::model::{BackendOptions, SceneModel, preprocess};
 use sha2::Digest;
 
 fn repo() -> PathBuf {
@@ -21,7 +21,8 @@ fn golden() -> serde_json::Value {
 
 fn demo() -> (Vec<u8>, SceneModel) {
     let bytes = std::fs::read(repo().join("models/redkitchen.onnx")).expect("demo scene");
-    let model = SceneModel::from_onnx_bytes(&bytes).expect("the demo scene loads in tract");
+    let model = SceneModel::from_onnx_bytes(&bytes, &BackendOptions::default())
+        .expect("the demo scene loads in tract");
     (bytes, model)
 }
 

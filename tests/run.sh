@@ -26,6 +26,11 @@ if [ ! -f "$trainer_stamp" ] || [ "$(cat "$trainer_stamp")" != "$trainer_hash" ]
   "$venv/bin/pip" install --quiet -e "training[test]"
   echo "$trainer_hash" >"$trainer_stamp"
 fi
+# The ONNX Runtime backend's tests (cargo feature `ort`) load the library inside the trainer's onnxruntime wheel.
+if [ -z "${ORT_DYLIB_PATH:-}" ]; then
+  ORT_DYLIB_PATH="$(ls "$venv"/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* | head -n 1)"
+  export ORT_DYLIB_PATH
+fi
 echo "== ruff"
 "$venv/bin/ruff" check --line-length 120 benches
 "$venv/bin/ruff" format --check --line-length 120 benches
@@ -37,10 +42,10 @@ echo "== pytest (training)"
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy"
-cargo clippy --locked --all-targets -- -D warnings
+cargo clippy --locked --all-targets --features ort -- -D warnings
 echo "== cargo bench (smoke run of benches/solver.rs: prints timings, asserts nothing)"
-cargo test --locked --benches
-echo "== cargo test"
-cargo test --locked --lib --bins --tests
+cargo test --locked --features ort --benches
+echo "== cargo test (with the ONNX Runtime backend)"
+cargo test --locked --features ort --lib --bins --tests
 echo "== cargo build --release (the Dockerfile's build step)"
 cargo build --locked --release --bin ascore

@@ -46,9 +46,11 @@ pub struct AppState {
 impl AppState {
     /// Opens the scene directory and loads its scenes; scenes that fail to load are logged and skipped.
     pub fn open(config: ServeConfig) -> Result<Self, Error> {
-        crate::model::set_inference_threads(config.inference_threads);
+        if config.inference.kind == crate::model::BackendKind::Tract {
+            crate::model::set_inference_threads(config.inference.threads);
+        }
         let store = SceneStore::open(&config.scenes_dir)?;
-        let (registry, failures) = SceneRegistry::open(store)?;
+        let (registry, failures) = SceneRegistry::open(store, config.inference.clone())?;
         for (id, error) in failures {
             tracing::error!(scene = %id, code = error.code(), %error, "scene not loaded");
         }

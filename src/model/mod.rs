@@ -1,14 +1,22 @@
-//! Scene models: the ONNX contract between trainer and server ([`Contract`]), the runtime behind a small
-//! backend interface ([`InferenceBackend`], with tract as [`TractBackend`]), and the preprocessing that turns a
-//! decoded photo into the network's input ([`preprocess`]).
+//! Scene models: the ONNX contract between trainer and server ([`Contract`]), the runtimes behind one backend
+//! interface ([`InferenceBackend`]: tract by default, ONNX Runtime with the `ort` feature), and the preprocessing
+//! that turns a decoded photo into the network's input ([`preprocess`]).
 //!
 //! [`SceneModel::from_onnx_bytes`] is the one way a model enters the server: parse, check the contract, build
 //! a plan at the contract's fixed input size, run a warm-up inference and check its output shape.
 
+mod backend;
 mod contract;
+#[cfg(feature = "ort")]
+mod onnxruntime;
 mod preprocess;
 mod runtime;
+mod tract;
 
+pub use backend::{
+    BackendKind, BackendOptions, Device, GraphSpec, InferenceBackend, build_backend, set_inference_threads,
+};
 pub use contract::{CONTRACT_FORMAT, CONTRACT_KEY, Contract, InputSpec, OutputSpec};
 pub use preprocess::{ModelInput, preprocess};
-pub use runtime::{InferenceBackend, SceneModel, TractBackend, set_inference_threads};
+pub use runtime::{SceneModel, dense_graph, read_onnx};
+pub use tract::{NodeProfile, OpProfile, Profile, TractBackend};

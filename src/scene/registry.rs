@@ -12,7 +12,7 @@ use sha2::{Digest, Sha256};
 
 use super::{SceneId, SceneStore};
 use crate::Error;
-use crate::model::SceneModel;
+use crate::model::{BackendOptions, SceneModel};
 
 /// What is known about a registered scene besides its model.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,8 +38,8 @@ pub struct Scene {
 
 impl Scene {
     /// Builds a scene from the bytes of an ONNX file (see [`SceneModel::from_onnx_bytes`]).
-    pub fn from_onnx_bytes(id: SceneId, bytes: &[u8]) -> Result<Self, Error> {
-        let model = SceneModel::from_onnx_bytes(bytes)?;
+    pub fn from_onnx_bytes(id: SceneId, bytes: &[u8], options: &BackendOptions) -> Result<Self, Error> {
+        let model = SceneModel::from_onnx_bytes(bytes, options)?;
         let sha256 = Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect();
         let info = SceneInfo { size_bytes: bytes.len() as u64, sha256, loaded_at: SystemTime::now() };
         Ok(Self { id, model, info })
@@ -50,6 +50,7 @@ impl Scene {
 #[derive(Debug)]
 pub struct SceneRegistry {
     store: SceneStore,
+    backend: BackendOptions,
     scenes: RwLock<BTreeMap<SceneId, Arc<Scene>>>,
     /// Serialises persist-and-swap (and delete) so that file and map change together.
     writes: Mutex<()>,
@@ -62,18 +63,18 @@ fn poisoned<T>(_: T) -> Error {
 impl SceneRegistry {
     /// Opens the store and loads every scene file in it. A file that does not load is reported in the second
     /// value and skipped (it stays on disk for an operator to inspect).
-    pub fn open(store: SceneStore) -> Result<(Self, Vec<(SceneId, Error)>), Error> {
+    pub fn open(store: SceneStore, backend: BackendOptions) -> Result<(Self, Vec<(SceneId, Error)>), Error> {
         let mut scenes = BTreeMap::new();
         let mut failures = Vec::new();
         for id in store.list()? {
-            match store.read(&id).and_then(|bytes| Scene::from_onnx_bytes(id.clone(), &bytes)) {
+            match store.read(&id).and_then(|bytes| Scene::from_onnx_bytes(id.clone(), &bytes, &backend)) {
                 Ok(scene) => {
                     scenes.insert(id, Arc::new(scene));
                 }
                 Err(error) => failures.push((id, error)),
             }
         }
-        let registry = Self { store, scenes: RwLock::new(scenes), writes: Mutex::new(()) };
+        let registry = Self { store, backend, scenes: RwLock::new(scenes), writes: Mutex::new(()) };
         Ok((registry, failures))
     }
 
@@ -106,7 +107,7 @@ impl SceneRegistry {
     /// Builds the scene from `bytes` (blocking: plan building and warm-up take up to seconds), then persists
     /// it and swaps it in. Returns the scene and whether it replaced one. On error nothing changes.
     pub fn register(&self, id: SceneId, bytes: &[u8]) -> Result<(Arc<Scene>, bool), Error> {
-        let scene = Arc::new(Scene::from_onnx_bytes(id.clone(), bytes)?);
+        let scene = Arc::new(Scene::from_onnx_bytes(id.clone(), bytes, &self.backend)?);
         let _write = self.writes.lock().map_err(poisoned)?;
         self.store.write(&id, bytes)?;
         let replaced = self.scenes.write().map_err(poisoned)?.insert(id, scene.clone()).is_some();
