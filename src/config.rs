@@ -54,6 +54,8 @@ pub struct RawConfig {
     pub retry_after_s: Option<u64>,
     /// PnP-RANSAC inlier threshold in model-input pixels (default 10).
     pub ransac_threshold_px: Option<f64>,
+    /// PnP-RANSAC inlier threshold for sparse scenes, pixels at 640 px image width (default 12, A-SCoRe's).
+    pub sparse_ransac_threshold_px: Option<f64>,
     /// PnP-RANSAC time budget per query in milliseconds (default 200).
     pub ransac_time_budget_ms: Option<u64>,
     /// Fewest inliers of a localized pose (default 10, as the trainer's `evaluate`).
@@ -99,6 +101,7 @@ impl RawConfig {
             request_timeout_ms: parsed(&get, "ASCORE_REQUEST_TIMEOUT_MS")?,
             retry_after_s: parsed(&get, "ASCORE_RETRY_AFTER_S")?,
             ransac_threshold_px: parsed(&get, "ASCORE_RANSAC_THRESHOLD_PX")?,
+            sparse_ransac_threshold_px: parsed(&get, "ASCORE_SPARSE_RANSAC_THRESHOLD_PX")?,
             ransac_time_budget_ms: parsed(&get, "ASCORE_RANSAC_TIME_BUDGET_MS")?,
             min_inliers: parsed(&get, "ASCORE_MIN_INLIERS")?,
             confidence: None,
@@ -124,6 +127,7 @@ impl RawConfig {
             request_timeout_ms: over.request_timeout_ms.or(self.request_timeout_ms),
             retry_after_s: over.retry_after_s.or(self.retry_after_s),
             ransac_threshold_px: over.ransac_threshold_px.or(self.ransac_threshold_px),
+            sparse_ransac_threshold_px: over.sparse_ransac_threshold_px.or(self.sparse_ransac_threshold_px),
             ransac_time_budget_ms: over.ransac_time_budget_ms.or(self.ransac_time_budget_ms),
             min_inliers: over.min_inliers.or(self.min_inliers),
             confidence: over.confidence.or(self.confidence),
@@ -193,6 +197,12 @@ impl ServeConfig {
         if !(threshold_px.is_finite() && threshold_px > 0.0) {
             return Err(Error::Config(format!("ransac_threshold_px must be positive, got {threshold_px}")));
         }
+        let sparse_threshold_px = raw.sparse_ransac_threshold_px.unwrap_or(12.0);
+        if !(sparse_threshold_px.is_finite() && sparse_threshold_px > 0.0) {
+            return Err(Error::Config(format!(
+                "sparse_ransac_threshold_px must be positive, got {sparse_threshold_px}"
+            )));
+        }
         let mut solver = AbsolutePoseOptions::default().with_threshold(threshold_px);
         solver.ransac.max_duration = Some(Duration::from_millis(positive(
             raw.ransac_time_budget_ms.unwrap_or(200),
@@ -244,6 +254,7 @@ impl ServeConfig {
                 max_pixels: positive(raw.max_image_pixels.unwrap_or(40_000_000), "max_image_pixels")?,
                 solver,
                 confidence,
+                sparse_threshold_px_at_640: sparse_threshold_px,
             },
         })
     }

@@ -8,7 +8,7 @@
 
 use std::time::{Duration, Instant};
 
-use nalgebra::{Matrix3, Vector2, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::Error;
@@ -119,6 +119,20 @@ pub struct PipelineConfig {
     pub solver: AbsolutePoseOptions,
     /// Confidence calibration.
     pub confidence: ConfidenceModel,
+    /// PnP-RANSAC threshold for sparse scenes, in pixels of a 640 px wide image (A-SCoRe's sparse setting is
+    /// 12 px at 640x480), scaled to the model input's width; dense scenes use `solver`'s threshold.
+    pub sparse_threshold_px_at_640: f64,
+}
+
+impl PipelineConfig {
+    /// The solver options for a scene: `solver`, with the sparse threshold scaled to the input for sparse scenes.
+    pub fn solver_for(&self, contract: &crate::model::Contract) -> AbsolutePoseOptions {
+        if contract.sparse.is_none() {
+            return self.solver.clone();
+        }
+        let threshold_px = self.sparse_threshold_px_at_640 * contract.input.width as f64 / 640.0;
+        self.solver.clone().with_threshold(threshold_px)
+    }
 }
 
 /// A rigid transform as a unit quaternion and a translation (metres).
@@ -244,27 +258,11 @@ pub fn localize(
     let decoded = Instant::now();
     let input = preprocess(&image, camera, &model.contract)?;
     let preprocessed = Instant::now();
-    let coords_b3hw = model.infer(&input.image_b1hw)?;
+    let found = model.correspondences(&input.image_b1hw)?;
     let inferred = Instant::now();
-
-    let (rows, cols) = model.contract.cells_hw();
-    let stride = model.contract.stride as f64;
-    let cells = rows * cols;
-    let mut pixels = Vec::with_capacity(cells);
-    let mut points_world = Vec::with_capacity(cells);
-    for i in 0..rows {
-        for j in 0..cols {
-            let k = i * cols + j;
-            let point = Vector3::new(coords_b3hw[k], coords_b3hw[cells + k], coords_b3hw[2 * cells + k])
-                .cast::<f64>();
-            if point.iter().all(|v| v.is_finite()) {
-                // Cell (i, j) is input pixel (8j + 4, 8i + 4), the trainer's convention.
-                pixels.push(Vector2::new(j as f64 * stride + stride / 2.0, i as f64 * stride + stride / 2.0));
-                points_world.push(point);
-            }
-        }
-    }
-    let outcome = estimate_absolute_pose(&input.camera, &pixels, &points_world, &config.solver)?;
+    let (pixels, points_world) = (found.pixels, found.points_world);
+    let solver_options = config.solver_for(&model.contract);
+    let outcome = estimate_absolute_pose(&input.camera, &pixels, &points_world, &solver_options)?;
     let solved = Instant::now();
 
     let stats = outcome.stats();
@@ -280,7 +278,7 @@ pub fn localize(
         local_optimizations: stats.ransac.local_optimizations,
         refinement_iterations: stats.refinement_iterations,
         stop_reason: stats.ransac.stop,
-        threshold_px: config.solver.ransac.threshold,
+        threshold_px: solver_options.ransac.threshold,
     };
     let mut answer = Localization {
         scene: scene_id.to_owned(),

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use ascore::config::{RawConfig, ServeConfig};
 use ascore::geometry::Camera;
 use ascore::localize::{LocalizeOptions, localize};
-use ascore::model::{BackendKind, BackendOptions, SceneModel, preprocess};
+use ascore::model::{BackendKind, BackendOptions, Device, SceneModel, preprocess};
 
 /// Largest difference allowed between backends, metres (issue 6).
 const TOLERANCE_M: f32 = 1e-4;
@@ -90,4 +90,14 @@ fn the_pipeline_finds_the_same_pose_on_both_backends() {
     let gap = centre(&a).iter().zip(centre(&b)).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
     eprintln!("camera centres: tract {:?}, ONNX Runtime {:?}", centre(&a), centre(&b));
     assert!(gap < 1e-3, "camera centres differ by {gap} m");
+}
+
+/// The PyPI CPU wheel has no CUDA execution provider: asking for CUDA must fail the registration with a message
+/// naming it, not fall back to the CPU silently.
+#[test]
+fn cuda_without_the_provider_is_a_clear_error() {
+    let bytes = std::fs::read(repo().join("models/redkitchen.onnx")).expect("demo scene");
+    let options = BackendOptions { kind: BackendKind::Ort, device: Device::Cuda, ..BackendOptions::default() };
+    let error = SceneModel::from_onnx_bytes(&bytes, &options).expect_err("no CUDA provider in the CPU wheel");
+    assert!(error.to_string().contains("CUDA"), "{error}");
 }

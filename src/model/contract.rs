@@ -18,6 +18,8 @@ const MAX_INPUT_SIDE_PX: usize = 2048;
 const STRIDE: usize = 8;
 const CELL_CENTRE: &str = "8j+4,8i+4";
 const NORMALISATION: &str = "x/255*2-1";
+/// Most keypoints a sparse contract may ask for (the paper's SuperPoint setting is 4096).
+const MAX_KEYPOINTS: usize = 16_384;
 
 /// The network input.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,17 +49,75 @@ pub struct OutputSpec {
     pub frame: String,
 }
 
+/// The keypoint detector of a sparse scene: a graph output holding the detector's scores after non-maximum
+/// suppression and thresholding (zero elsewhere), and the rule that turns them into keypoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DetectorSpec {
+    /// `harris` (the only detector the trainer exports).
+    pub kind: String,
+    /// Score threshold (applied in the graph; recorded here).
+    pub threshold: f64,
+    /// Non-maximum suppression radius in input pixels (applied in the graph).
+    pub nms_radius_px: usize,
+    /// Most keypoints per image; also the head's batch size.
+    pub max_keypoints: usize,
+    /// Pixels next to the border without keypoints (applied in the graph).
+    pub border_px: usize,
+    /// Name of the `[1, 1, H, W]` scores output.
+    pub output: String,
+}
+
+/// The descriptor map of a sparse scene.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeaturesSpec {
+    /// Output name.
+    pub name: String,
+    /// `[1, D, H / stride, W / stride]`.
+    pub shape: Vec<usize>,
+    /// `l2_per_cell`.
+    pub normalisation: String,
+}
+
+/// The per-keypoint head of a sparse scene: its input takes `max_keypoints` descriptors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeadSpec {
+    /// Input name.
+    pub input: String,
+    /// `[max_keypoints, D]`.
+    pub shape: Vec<usize>,
+}
+
+/// What a sparse scene adds to the contract.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SparseSpec {
+    /// The detector.
+    pub detector: DetectorSpec,
+    /// The descriptor map.
+    pub features: FeaturesSpec,
+    /// The head.
+    pub head: HeadSpec,
+}
+
+impl SparseSpec {
+    /// Descriptor length D.
+    pub fn descriptor_dim(&self) -> usize {
+        self.features.shape[1]
+    }
+}
+
 /// The fields of the contract the server uses, validated; `raw` keeps the whole JSON.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Contract {
-    /// `dense` (sparse scenes are not served yet).
+    /// `dense` (coordinates for every cell) or `sparse` (coordinates at detected keypoints).
     pub mode: String,
     /// Network input.
     pub input: InputSpec,
     /// Output stride in pixels (8).
     pub stride: usize,
-    /// Network output.
+    /// Network output (dense: `[1, 3, H / 8, W / 8]`; sparse: the head's `[max_keypoints, 3]`).
     pub output: OutputSpec,
+    /// Detector, descriptor map and head of a sparse scene.
+    pub sparse: Option<SparseSpec>,
     /// Parameter count from `architecture.parameters`, when present.
     pub parameters: Option<u64>,
     /// The contract as embedded in the file.
@@ -73,6 +133,54 @@ struct RawContract {
     cell_centre: String,
     output: OutputSpec,
     scene_offset_applied: String,
+    detector: Option<DetectorSpec>,
+    features: Option<FeaturesSpec>,
+    head: Option<HeadSpec>,
+}
+
+/// Checks the sparse sections against the input size and each other.
+fn sparse_spec(c: &RawContract) -> Result<SparseSpec, Error> {
+    let invalid = |message: String| Err(Error::InvalidContract(message));
+    let (Some(detector), Some(features), Some(head)) =
+        (c.detector.clone(), c.features.clone(), c.head.clone())
+    else {
+        return invalid("a sparse contract needs detector, features and head".into());
+    };
+    if detector.kind != "harris" {
+        return invalid(format!(
+            "detector {:?}; the server reads the trainer's \"harris\" scores",
+            detector.kind
+        ));
+    }
+    if detector.max_keypoints == 0 || detector.max_keypoints > MAX_KEYPOINTS {
+        return invalid(format!("max_keypoints {} must be in 1..={MAX_KEYPOINTS}", detector.max_keypoints));
+    }
+    let (h, w) = (c.input.height, c.input.width);
+    let dim = features.shape.get(1).copied().unwrap_or(0);
+    if features.shape != [1, dim, h / STRIDE, w / STRIDE] || dim == 0 {
+        return invalid(format!(
+            "features shape {:?}, expected [1, D, {}, {}]",
+            features.shape,
+            h / STRIDE,
+            w / STRIDE
+        ));
+    }
+    if features.normalisation != "l2_per_cell" {
+        return invalid(format!(
+            "features normalisation {:?}; expected \"l2_per_cell\"",
+            features.normalisation
+        ));
+    }
+    if head.shape != [detector.max_keypoints, dim] {
+        return invalid(format!("head shape {:?}, expected [{}, {dim}]", head.shape, detector.max_keypoints));
+    }
+    if c.output.shape != [detector.max_keypoints, 3] {
+        return invalid(format!(
+            "output shape {:?}, expected [{}, 3]",
+            c.output.shape, detector.max_keypoints
+        ));
+    }
+    Ok(SparseSpec { detector, features, head })
 }
 
 impl Contract {
@@ -86,8 +194,8 @@ impl Contract {
         if c.format != CONTRACT_FORMAT {
             return invalid(format!("format {:?}, this server reads {CONTRACT_FORMAT:?}", c.format));
         }
-        if c.mode != "dense" {
-            return invalid(format!("mode {:?} is not served (dense only)", c.mode));
+        if c.mode != "dense" && c.mode != "sparse" {
+            return invalid(format!("mode {:?}; the server serves dense and sparse scenes", c.mode));
         }
         if c.stride != STRIDE || c.cell_centre != CELL_CENTRE {
             return invalid(format!(
@@ -113,8 +221,9 @@ impl Contract {
                 c.input.channels, c.input.normalisation
             ));
         }
+        let sparse = if c.mode == "sparse" { Some(sparse_spec(&c)?) } else { None };
         let expected_shape = [1, 3, h / STRIDE, w / STRIDE];
-        if c.output.shape != expected_shape {
+        if sparse.is_none() && c.output.shape != expected_shape {
             return invalid(format!("output shape {:?}, expected {expected_shape:?}", c.output.shape));
         }
         if c.output.units != "m" || c.output.frame != "world" {
@@ -130,7 +239,7 @@ impl Contract {
             ));
         }
         let parameters = raw.pointer("/architecture/parameters").and_then(serde_json::Value::as_u64);
-        Ok(Self { mode: c.mode, input: c.input, stride: c.stride, output: c.output, parameters, raw })
+        Ok(Self { mode: c.mode, input: c.input, stride: c.stride, output: c.output, sparse, parameters, raw })
     }
 
     /// Output grid size in cells: (rows, columns).
@@ -179,5 +288,40 @@ mod tests {
         }
         let error = Contract::from_json("{\"format\": 1}").expect_err("mistyped");
         assert!(error.to_string().contains("missing or mistyped"), "{error}");
+    }
+
+    fn sparse_json() -> serde_json::Value {
+        let mut json = contract_json();
+        json["mode"] = "sparse".into();
+        json["output"]["shape"] = serde_json::json!([512, 3]);
+        json["detector"] = serde_json::json!({"kind": "harris", "threshold": 0.01, "nms_radius_px": 3,
+            "max_keypoints": 512, "border_px": 4, "output": "keypoint_scores"});
+        json["features"] = serde_json::json!({"name": "features", "shape": [1, 128, 15, 20],
+            "normalisation": "l2_per_cell"});
+        json["head"] = serde_json::json!({"input": "descriptors", "shape": [512, 128]});
+        json
+    }
+
+    #[test]
+    fn reads_a_sparse_contract_and_checks_its_shapes() {
+        let contract = Contract::from_json(&sparse_json().to_string()).expect("valid");
+        let sparse = contract.sparse.as_ref().expect("sparse");
+        assert_eq!((sparse.detector.max_keypoints, sparse.descriptor_dim()), (512, 128));
+        let cases: [(&str, serde_json::Value); 4] = [
+            ("/features/shape", serde_json::json!([1, 128, 16, 20])),
+            ("/head/shape", serde_json::json!([256, 128])),
+            ("/output/shape", serde_json::json!([1, 3, 15, 20])),
+            ("/detector/kind", "superpoint".into()),
+        ];
+        for (pointer, value) in cases {
+            let mut json = sparse_json();
+            *json.pointer_mut(pointer).expect("field exists") = value;
+            let error = Contract::from_json(&json.to_string()).expect_err(pointer);
+            assert_eq!(error.code(), "invalid_contract", "{pointer}");
+        }
+        let mut json = sparse_json();
+        json.as_object_mut().expect("object").remove("head");
+        let error = Contract::from_json(&json.to_string()).expect_err("no head");
+        assert!(error.to_string().contains("needs detector, features and head"), "{error}");
     }
 }

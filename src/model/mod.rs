@@ -1,4 +1,4 @@
-//! Scene models: the ONNX contract between trainer and server ([`Contract`]), the runtimes behind one backend
+//! Scene models, dense and sparse: the ONNX contract between trainer and server ([`Contract`]), the runtimes behind one backend
 //! interface ([`InferenceBackend`]: tract by default, ONNX Runtime with the `ort` feature), and the preprocessing
 //! that turns a decoded photo into the network's input ([`preprocess`]).
 //!
@@ -7,6 +7,8 @@
 
 mod backend;
 mod contract;
+mod graph;
+mod keypoints;
 #[cfg(feature = "ort")]
 mod onnxruntime;
 mod preprocess;
@@ -16,7 +18,12 @@ mod tract;
 pub use backend::{
     BackendKind, BackendOptions, Device, GraphSpec, InferenceBackend, build_backend, set_inference_threads,
 };
-pub use contract::{CONTRACT_FORMAT, CONTRACT_KEY, Contract, InputSpec, OutputSpec};
+pub use contract::{
+    CONTRACT_FORMAT, CONTRACT_KEY, Contract, DetectorSpec, FeaturesSpec, HeadSpec, InputSpec, OutputSpec,
+    SparseSpec,
+};
+pub use graph::cut;
+pub use keypoints::{sample_bilinear, select_keypoints};
 pub use preprocess::{ModelInput, preprocess};
-pub use runtime::{SceneModel, dense_graph, read_onnx};
+pub use runtime::{Correspondences, SceneModel, dense_graph, read_onnx};
 pub use tract::{NodeProfile, OpProfile, Profile, TractBackend};
