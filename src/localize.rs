@@ -189,7 +189,7 @@ pub struct SolverDiagnostics {
 pub struct Localization {
     /// The scene queried.
     pub scene: String,
-    /// The scene's mode (`dense`).
+    /// The scene's mode: `dense` (coordinates per 8x8 cell) or `sparse` (coordinates at detected keypoints).
     pub mode: String,
     /// Whether a pose was found.
     pub localized: bool,
@@ -203,7 +203,7 @@ pub struct Localization {
     pub camera_from_world: Option<PoseJson>,
     /// Camera centre in world coordinates (metres), when localized.
     pub camera_center: Option<[f64; 3]>,
-    /// Correspondences that went into PnP-RANSAC (cells with finite coordinates).
+    /// Correspondences that went into PnP-RANSAC (cells, or keypoints, with finite coordinates).
     pub correspondences: usize,
     /// Inliers of the returned pose (of the best hypothesis when not localized).
     pub inliers: usize,

@@ -97,7 +97,8 @@ fn the_pipeline_finds_the_same_pose_on_both_backends() {
 #[test]
 fn cuda_without_the_provider_is_a_clear_error() {
     let bytes = std::fs::read(repo().join("models/redkitchen.onnx")).expect("demo scene");
-    let options = BackendOptions { kind: BackendKind::Ort, device: Device::Cuda, ..BackendOptions::default() };
+    let options =
+        BackendOptions { kind: BackendKind::Ort, device: Device::Cuda, ..BackendOptions::default() };
     let error = SceneModel::from_onnx_bytes(&bytes, &options).expect_err("no CUDA provider in the CPU wheel");
     assert!(error.to_string().contains("CUDA"), "{error}");
 }

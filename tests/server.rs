@@ -247,6 +247,52 @@ fn demo_scene_uploaded_over_http_localizes_held_out_frames_at_its_documented_acc
     );
 }
 
+/// The bundled sparse scene (issue 7): registered over HTTP like a dense one, answering with its mode and solving
+/// at its keypoints, at the accuracy its contract documents (the trainer's `evaluate` on all 200 held-out frames).
+#[test]
+fn sparse_scene_uploaded_over_http_localizes_held_out_frames_at_its_documented_accuracy() {
+    let server = Server::start(RawConfig::default());
+    let client = http_client();
+    let bytes =
+        std::fs::read(manifest_dir().join("models/redkitchen-sparse.onnx")).expect("sparse demo scene");
+    let response = register(&client, &server, "redkitchen-sparse", bytes);
+    assert_eq!(response.status().as_u16(), 201);
+    let details: Value = response.json().expect("JSON");
+    let contract = &details["contract"];
+    assert_eq!(contract["mode"], "sparse");
+    let max_keypoints = contract["detector"]["max_keypoints"].as_u64().expect("max_keypoints");
+    let documented = &contract["accuracy"];
+    let documented_cm = documented["median_translation_cm"].as_f64().expect("documented accuracy");
+    let documented_deg = documented["median_rotation_deg"].as_f64().expect("documented rotation accuracy");
+    let (mut translations, mut rotations) = (Vec::new(), Vec::new());
+    for index in held_out_frames(4) {
+        let (jpeg, world_from_camera_gt) = frame(index);
+        let response = localize(&client, &server, "redkitchen-sparse", jpeg);
+        assert_eq!(response.status().as_u16(), 200, "frame {index}");
+        let answer: Value = response.json().expect("JSON");
+        assert_eq!(answer["mode"], "sparse");
+        let correspondences = answer["correspondences"].as_u64().expect("correspondences");
+        assert!(correspondences <= max_keypoints, "{correspondences} correspondences");
+        let (cm, deg) = if answer["localized"] == true {
+            pose_error(&answer, &world_from_camera_gt)
+        } else {
+            (f64::INFINITY, f64::INFINITY)
+        };
+        translations.push(cm);
+        rotations.push(deg);
+    }
+    let (median_cm, median_deg) = (upper_median(translations), upper_median(rotations));
+    eprintln!(
+        "sparse, 50 held-out frames over HTTP: median {median_cm:.1} cm / {median_deg:.2} deg (documented: \
+         {documented_cm:.1} cm / {documented_deg:.2} deg)"
+    );
+    assert!(median_cm <= documented_cm * 1.3 + 2.0, "median {median_cm} cm vs documented {documented_cm}");
+    assert!(
+        median_deg <= documented_deg * 1.3 + 0.5,
+        "median {median_deg} deg vs documented {documented_deg}"
+    );
+}
+
 /// The demo model with its scene offset (the initializer added by the graph's last node) moved by `shift_m`:
 /// every scene coordinate, and so every camera centre, moves by the same amount.
 fn shifted_model(shift_m: [f32; 3]) -> Vec<u8> {

@@ -21,7 +21,7 @@ use crate::scene::{Scene, SceneId};
 pub struct SceneSummary {
     /// Scene id.
     pub id: String,
-    /// `dense`.
+    /// `dense` or `sparse`.
     pub mode: String,
     /// Network input width in pixels; photos are resized to it.
     pub input_width: usize,

@@ -1,4 +1,4 @@
-"""The `ascore-train` command: prepare | train | export | evaluate | golden.
+"""The `ascore-train` command: prepare | train | export | evaluate | golden | triangulate.
 
 This module owns argument parsing and the error boundary: an `AscoreError` (bad input) is printed as one line
 "ascore-train: error: ..." on stderr with exit status 2, never as a traceback.
@@ -9,6 +9,10 @@ Typical run (RedKitchen frames, a held-out block):
     ascore-train export --checkpoint runs/kitchen/checkpoint.pt --out models/kitchen.onnx
     ascore-train evaluate --model models/kitchen.onnx --dataset ../shared/data/7scenes-redkitchen \
         --frames 400-499 --json eval.json
+
+Sparse mode: `train --cache <cache>/sparse-<H>x<W>` (a triangulated cache) trains the sparse model (preset
+cpu-small-sparse unless --preset); `export` writes a sparse checkpoint to the one sparse ONNX file; `evaluate`
+localizes with a sparse file at the keypoints (threshold 12 * W / 640 px unless --threshold-px).
 """
 
 from __future__ import annotations
@@ -52,9 +56,15 @@ def build_parser() -> argparse.ArgumentParser:
     prepare.add_argument("--force", action="store_true", help="recompute frames that are already cached")
 
     train = commands.add_parser("train", help="train a model from a prepared cache")
-    train.add_argument("--cache", required=True, help="a <cache>/<H>x<W> folder written by prepare")
+    train.add_argument(
+        "--cache", required=True, help="a <cache>/<H>x<W> folder written by prepare, or a sparse-<H>x<W> one"
+    )
     train.add_argument("--out", required=True, help="run folder: checkpoint.pt, train_log.jsonl")
-    train.add_argument("--preset", default="cpu-small", help="lite | big (the paper's) | cpu-small (ours)")
+    train.add_argument(
+        "--preset",
+        help="dense: lite | big (the paper's) | cpu-small (ours, default); "
+        "sparse: sparse (the paper's) | cpu-small-sparse (ours, default)",
+    )
     train.add_argument("--iterations", type=int, default=1000)
     train.add_argument("--batch-size", type=int, default=4)
     train.add_argument("--lr", type=float, default=1e-4)
@@ -80,7 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--model", required=True, help="an exported .onnx scene model")
     _add_dataset_args(evaluate, "test")
     evaluate.add_argument("--json", required=True, help="where to write per-frame errors and the summary")
-    evaluate.add_argument("--threshold-px", type=float, default=10.0)
+    evaluate.add_argument(
+        "--threshold-px", type=float, help="PnP-RANSAC threshold (default: dense 10, sparse 12 * width / 640)"
+    )
     evaluate.add_argument("--min-inliers", type=int, default=10)
     evaluate.add_argument("--threads", type=int)
 
@@ -88,6 +100,29 @@ def build_parser() -> argparse.ArgumentParser:
     golden.add_argument("--model", required=True, help="an exported .onnx scene model")
     golden.add_argument("--image", required=True, help="a real frame")
     golden.add_argument("--out", required=True, help="folder for <frame>.input.png and <frame>.golden.json")
+
+    triangulate = commands.add_parser(
+        "triangulate", help="sparse ground truth: match Harris keypoints between posed RGB frames and triangulate"
+    )
+    _add_dataset_args(triangulate, "train")
+    triangulate.add_argument("--cache", required=True, help="cache root; files go to <cache>/sparse-<H>x<W>/")
+    triangulate.add_argument("--height", type=int, default=120)
+    triangulate.add_argument("--width", type=int, default=160)
+    triangulate.add_argument("--threshold", type=float, help="Harris response threshold (default: the detector's)")
+    triangulate.add_argument("--max-keypoints", type=int, help="keypoints per frame (default 512)")
+    triangulate.add_argument("--nms-radius", type=int, help="non-maximum suppression radius in pixels (default 3)")
+    triangulate.add_argument("--border", type=int, help="no keypoints this close to the image edge (default 4)")
+    triangulate.add_argument("--neighbours", type=int, help="nearest frames matched with each frame")
+    triangulate.add_argument("--max-epipolar-px", type=float, help="epipolar distance limit of a match")
+    triangulate.add_argument("--max-reprojection-px", type=float, help="reprojection error limit of a point")
+    triangulate.add_argument("--min-angle-deg", type=float, help="smallest triangulation angle of a point")
+    triangulate.add_argument(
+        "--max-point-sigma-m", type=float, help="largest 1-sigma position uncertainty of a point (metres, 0: off)"
+    )
+    triangulate.add_argument(
+        "--max-relative-sigma", type=float, help="largest 1-sigma position uncertainty of a point / its depth (0: off)"
+    )
+    triangulate.add_argument("--no-depth-check", action="store_true", help="ignore depth maps (RGB only)")
     return parser
 
 
@@ -101,12 +136,14 @@ def _run(args) -> int:
         print(f"{folder}: {len(manifest['frames'])} frames, {manifest['valid_cell_fraction']:.1%} cells valid")
         return 0
     if args.command == "train":
+        if _is_sparse_cache(args.cache):
+            return _train_sparse(args)
         from .train import TrainConfig, train
 
         config = TrainConfig(
             cache=args.cache,
             out_dir=args.out,
-            preset=args.preset,
+            preset=args.preset or "cpu-small",
             iterations=args.iterations,
             batch_size=args.batch_size,
             lr=args.lr,
@@ -141,7 +178,36 @@ def _run(args) -> int:
 
         print(write_golden(args.model, args.image, args.out))
         return 0
+    if args.command == "triangulate":
+        return _triangulate(args)
     raise AssertionError(args.command)
+
+
+def _triangulate(args) -> int:
+    from dataclasses import replace
+
+    from .data import open_dataset, select_frames
+    from .detector import DetectorConfig
+    from .triangulate import MatchConfig, prepare_sparse_cache
+
+    split = None if args.split == "all" else args.split
+    dataset = open_dataset(
+        args.dataset, split=split, poses_are_depth_camera=args.poses_are_depth_camera, rgb_only=args.no_depth_check
+    )
+    dataset = select_frames(dataset, args.frames)
+    detector = {"threshold": args.threshold, "max_keypoints": args.max_keypoints}
+    detector |= {"nms_radius_px": args.nms_radius, "border_px": args.border}
+    matching = {"neighbours": args.neighbours, "max_epipolar_px": args.max_epipolar_px}
+    matching |= {"max_reprojection_px": args.max_reprojection_px, "min_angle_deg": args.min_angle_deg}
+    matching |= {"max_point_sigma_m": args.max_point_sigma_m, "max_relative_sigma": args.max_relative_sigma}
+    try:
+        detector_config = replace(DetectorConfig(), **{k: v for k, v in detector.items() if v is not None})
+        match_config = replace(MatchConfig(), **{k: v for k, v in matching.items() if v is not None})
+    except ValueError as error:
+        raise AscoreError(f"triangulate: {error}") from None
+    report = prepare_sparse_cache(dataset, Path(args.cache), args.height, args.width, detector_config, match_config)
+    print(json.dumps(report, indent=2))
+    return 0
 
 
 def _export(args) -> int:
@@ -150,6 +216,8 @@ def _export(args) -> int:
     from .train import load_checkpoint, model_from_checkpoint
 
     payload = load_checkpoint(args.checkpoint)
+    if payload.get("mode") == "sparse":
+        return _export_sparse(args, payload)
     model = model_from_checkpoint(payload)
     height = args.height or payload["resolution"][0]
     width = args.width or payload["resolution"][1]
@@ -180,6 +248,55 @@ def _export(args) -> int:
         pass
     difference = check_parity(model, args.out, image_b1hw)
     print(f"{args.out}: {contract['architecture']['parameters']} parameters, ONNX Runtime parity {difference:.2e} m")
+    return 0
+
+
+def _is_sparse_cache(folder: str) -> bool:
+    try:
+        return json.loads((Path(folder) / "manifest.json").read_text()).get("kind") == "sparse"
+    except (OSError, ValueError, AttributeError):
+        return False  # the dense path reports a missing or bad manifest
+
+
+def _train_sparse(args) -> int:
+    from .train_sparse import SparseTrainConfig, train_sparse
+
+    config = SparseTrainConfig(
+        cache=args.cache,
+        out_dir=args.out,
+        preset=args.preset or "cpu-small-sparse",
+        iterations=args.iterations,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        schedule=args.schedule,
+        seed=args.seed,
+        device=args.device,
+        precision=args.precision,
+        augment=not args.no_augment,
+        workers=args.workers,
+        threads=args.threads,
+        checkpoint_every=args.checkpoint_every,
+        resume=args.resume,
+        stop_at=args.stop_at,
+    )
+    summary = train_sparse(config)
+    last = summary["losses_m"][-1] if summary["losses_m"] else None
+    print(f"{summary['checkpoint']}: sparse, {summary['iterations']} iterations, last loss {last} m")
+    return 0
+
+
+def _export_sparse(args, payload: dict) -> int:
+    from .sparse import export_sparse_checkpoint
+
+    accuracy = None
+    if args.accuracy:
+        try:
+            accuracy = json.loads(Path(args.accuracy).read_text())["summary"]
+        except (OSError, ValueError, KeyError) as error:
+            raise AscoreError(f"{args.accuracy}: not an evaluate JSON ({error})") from None
+    contract, differences = export_sparse_checkpoint(payload, args.out, args.height, args.width, accuracy)
+    parity = ", ".join(f"{name} {value:.2e}" for name, value in differences.items())
+    print(f"{args.out}: sparse, {contract['architecture']['parameters']} parameters, ONNX Runtime parity {parity}")
     return 0
 
 

@@ -16,6 +16,9 @@ Frames carry `world_from_camera` (4x4 camera-to-world, metres, OpenCV axes) for 
 are used as the colour camera's, as DSAC* and ACE do for their published numbers (the RedKitchen README notes the
 poses fit the depth camera slightly better; `poses_are_depth_camera=True` applies that reading instead).
 Depth is uint16 millimetres; 0 and 65535 are invalid.
+
+RGB-only captures (no depth; for `ascore-train triangulate`): "colmap" (a COLMAP text model) and "transforms" (a
+NeRF-style transforms.json), read by capture.py. `open_dataset(..., rgb_only=True)` ignores depth in any layout.
 """
 
 from __future__ import annotations
@@ -42,17 +45,27 @@ class Intrinsics:
     cy: float
     width: int
     height: int
+    # OpenCV lens distortion (k1, k2, p1, p2, k3) on normalised coordinates; all zero = pinhole. Unchanged by resizing.
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     def matrix(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    @property
+    def has_distortion(self) -> bool:
+        return any(c != 0.0 for c in self.distortion)
+
     def resized(self, width: int, height: int) -> Intrinsics:
         """Intrinsics of this image resized to width x height (K scaled by the resize factors)."""
         sx, sy = width / self.width, height / self.height
-        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height)
+        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height, self.distortion)
 
     def to_dict(self) -> dict:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
+        values = {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+        values |= {"width": self.width, "height": self.height}
+        if self.has_distortion:
+            values["distortion_k1_k2_p1_p2_k3"] = list(self.distortion)
+        return values
 
 
 # 7-Scenes (reference-facts.md): colour f = 525, depth f = 585, both centred, 640x480.
@@ -359,18 +372,33 @@ def detect_layout(root: Path) -> str:
         return "dsacstar"
     if _color_files(root) or _color_files(root / "frames"):
         return "flat"
+    from .capture import colmap_model_dir  # RGB-only phone captures (capture.py)
+
+    if (root / "transforms.json").is_file() or any(root.glob("transforms_*.json")):
+        return "transforms"
+    if colmap_model_dir(root) is not None:
+        return "colmap"
     raise DatasetError(
         f"{root}: not a dataset folder (expected seq-XX folders, frame-XXXXXX.color.* files, a frames/ folder, "
-        "or rgb/ poses/ calibration/ folders)"
+        "rgb/ poses/ calibration/ folders, a COLMAP text model (cameras.txt, images.txt) or a transforms.json)"
     )
 
 
-def open_dataset(root: str | Path, split: str | None = None, poses_are_depth_camera: bool = False) -> Dataset:
-    """Find the frames of a dataset folder in any supported layout. `split` is "train", "test" or None (all)."""
+def open_dataset(
+    root: str | Path, split: str | None = None, poses_are_depth_camera: bool = False, rgb_only: bool = False
+) -> Dataset:
+    """Find the frames of a dataset folder in any supported layout. `split` is "train", "test" or None (all).
+
+    `rgb_only` ignores depth maps (every Frame gets depth_path None); frames without depth files load either way.
+    """
     root = _require_dir(Path(root), "dataset folder")
     if split not in (None, "train", "test"):
         raise DatasetError(f"unknown split {split!r}; use train, test or none")
     layout = detect_layout(root)
+    if layout in ("colmap", "transforms"):
+        from .capture import read_colmap, read_transforms
+
+        return read_colmap(root) if layout == "colmap" else read_transforms(root, split)
     if layout == "7scenes":
         if split is None:
             sequences = sorted(p.name for p in root.glob("seq-*") if p.is_dir())
@@ -402,6 +430,8 @@ def open_dataset(root: str | Path, split: str | None = None, poses_are_depth_cam
             frames = []
             for part in parts:
                 frames += _dsacstar_frames(_require_dir(root / part, f"{part} folder"), f"{part}/")
+    if rgb_only:
+        frames = [replace(f, depth_path=None) for f in frames]
     return Dataset(root=root, layout=layout, split=split, frames=frames)
 
 

@@ -84,8 +84,6 @@ def summarise(per_frame: list[dict]) -> dict:
 
 
 def localize_frame(session, contract: dict, frame: Frame, threshold_px: float, min_inliers: int) -> dict:
-    import poselib
-
     height, width = contract["input"]["height"], contract["input"]["width"]
     image_hw = read_gray_image(frame.color_path, expected=frame.intrinsics, size_wh=(width, height))
     image_b1hw = (image_hw.astype(np.float32) / 255.0 * 2.0 - 1.0)[None, None]
@@ -97,13 +95,32 @@ def localize_frame(session, contract: dict, frame: Frame, threshold_px: float, m
     u_hw, v_hw = cell_centres_px(height, width)
     points2d_n2 = np.stack([u_hw.ravel(), v_hw.ravel()], axis=1)
     points3d_n3 = coords_b3hw[0].reshape(3, -1).T.astype(np.float64)
+    return solve_frame(frame, points2d_n2, points3d_n3, (height, width), threshold_px, min_inliers, inference_ms)
+
+
+def solve_frame(
+    frame: Frame,
+    points2d_n2: np.ndarray,
+    points3d_n3: np.ndarray,
+    input_hw: tuple[int, int],
+    threshold_px: float,
+    min_inliers: int,
+    inference_ms: float,
+) -> dict:
+    """PoseLib on one frame's correspondences (input pixels, world metres; non-finite points dropped) and the
+    per-frame record of the report: inliers, timings, and the pose error against the frame's ground truth."""
+    import poselib
+
+    height, width = input_hw
     finite = np.all(np.isfinite(points3d_n3), axis=1)
     k = frame.intrinsics.resized(width, height)
     camera = {"model": "PINHOLE", "width": width, "height": height, "params": [k.fx, k.fy, k.cx, k.cy]}
     started = time.perf_counter()
-    pose, info = poselib.estimate_absolute_pose(
-        points2d_n2[finite], points3d_n3[finite], camera, {"max_reproj_error": threshold_px}, {}
-    )
+    pose, info = None, {}
+    if int(finite.sum()) >= 4:
+        pose, info = poselib.estimate_absolute_pose(
+            points2d_n2[finite], points3d_n3[finite], camera, {"max_reproj_error": threshold_px}, {}
+        )
     pnp_ms = (time.perf_counter() - started) * 1000.0
     inliers = int(info.get("num_inliers", 0))
     result = {
@@ -112,7 +129,7 @@ def localize_frame(session, contract: dict, frame: Frame, threshold_px: float, m
         "correspondences": int(finite.sum()),
         "inference_ms": inference_ms,
         "pnp_ms": pnp_ms,
-        "localized": inliers >= min_inliers,
+        "localized": pose is not None and inliers >= min_inliers,
         "translation_cm": None,
         "rotation_deg": None,
     }
@@ -129,20 +146,27 @@ def localize_frame(session, contract: dict, frame: Frame, threshold_px: float, m
 def evaluate(
     model_path: str | Path,
     dataset: Dataset,
-    threshold_px: float = 10.0,
+    threshold_px: float | None = None,
     min_inliers: int = 10,
     threads: int | None = None,
     progress: bool = True,
 ) -> dict:
-    """Localize every frame of `dataset` with the model; returns {"model", "dataset", "summary", "frames"}."""
+    """Localize every frame of `dataset` with the model; returns {"model", "dataset", "summary", "frames"}.
+    threshold_px None: 10 px for dense models; sparse models go to sparse.evaluate_sparse (12 * width / 640 px)."""
     from tqdm import tqdm
 
     model_path = Path(model_path)
     if not model_path.is_file():
         raise AscoreError(f"{model_path}: model file does not exist")
     contract = read_contract(model_path)
+    if contract.get("mode") == "sparse":
+        from .sparse import evaluate_sparse
+
+        return evaluate_sparse(model_path, contract, dataset, threshold_px, min_inliers, threads, progress)
+    if threshold_px is None:
+        threshold_px = 10.0
     if contract.get("mode") != "dense":
-        raise ExportError(f"{model_path}: mode {contract.get('mode')!r} is not supported (dense only)")
+        raise ExportError(f"{model_path}: mode {contract.get('mode')!r} is not supported (dense or sparse)")
     session = onnx_session(model_path, threads)
     per_frame = [
         localize_frame(session, contract, frame, threshold_px, min_inliers)
