@@ -1,5 +1,7 @@
 //! `ascore bench inference`: one scene model's inference time on a chosen backend, alone and under concurrency,
-//! as the server runs it (the plan built once, then `runs` timed runs after `warmup` untimed ones).
+//! as the server runs it (the plans built once, then `runs` timed runs after `warmup` untimed ones). A run is
+//! [`SceneModel::correspondences`]: the network for a dense scene; for a sparse one the image graph, keypoint
+//! selection, bilinear sampling and the head.
 //!
 //! The input is a real frame through the server's preprocessing when `--image` is given, else a fixed
 //! pseudo-random image (seed 0): inference time does not depend on the pixel values. Prints one JSON object:
@@ -12,7 +14,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::Error;
-use crate::model::{BackendKind, BackendOptions, TractBackend, build_backend, dense_graph, read_onnx};
+use crate::model::{BackendKind, BackendOptions, SceneModel, TractBackend, dense_graph, read_onnx};
 
 /// What to run.
 #[derive(Debug, Clone)]
@@ -105,12 +107,12 @@ pub fn run(config: &InferenceBenchConfig) -> Result<InferenceBenchReport, Error>
         crate::model::set_inference_threads(config.backend.threads);
     }
     let start = Instant::now();
-    let (proto, contract) = read_onnx(&bytes)?;
-    let spec = dense_graph(&contract);
     let mut options = config.backend.clone();
     options.sessions = config.concurrency;
-    let backend = build_backend(&proto, &spec, &options)?;
+    // The scene model as the server builds it: one plan (dense) or two (sparse: image graph and head).
+    let model = SceneModel::from_onnx_bytes(&bytes, &options)?;
     let build_ms = start.elapsed().as_secs_f64() * 1e3;
+    let contract = &model.contract;
     let input = match &config.image {
         Some(path) => {
             let image_bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
@@ -118,9 +120,9 @@ pub fn run(config: &InferenceBenchConfig) -> Result<InferenceBenchReport, Error>
             // Intrinsics do not change the network's input; any valid camera will do.
             let (w, h) = (f64::from(image.width()), f64::from(image.height()));
             let camera = crate::geometry::Camera::pinhole(w, w, w / 2.0, h / 2.0)?;
-            crate::model::preprocess(&image, &camera, &contract)?.image_b1hw
+            crate::model::preprocess(&image, &camera, contract)?.image_b1hw
         }
-        None => synthetic_input(spec.input_len()),
+        None => synthetic_input(contract.input.height * contract.input.width * contract.input.channels),
     };
     let barrier = std::sync::Barrier::new(config.concurrency + 1);
     let cpu_before = std::cell::Cell::new(None);
@@ -129,14 +131,14 @@ pub fn run(config: &InferenceBenchConfig) -> Result<InferenceBenchReport, Error>
             .map(|_| {
                 scope.spawn(|| -> Result<(Vec<f64>, Instant, Instant), Error> {
                     for _ in 0..config.warmup {
-                        backend.run(&input)?;
+                        model.correspondences(&input)?;
                     }
                     barrier.wait();
                     let first = Instant::now();
                     let mut times = Vec::with_capacity(config.runs);
                     for _ in 0..config.runs {
                         let t = Instant::now();
-                        backend.run(&input)?;
+                        model.correspondences(&input)?;
                         times.push(t.elapsed().as_secs_f64() * 1e3);
                     }
                     Ok((times, first, Instant::now()))
@@ -168,10 +170,11 @@ pub fn run(config: &InferenceBenchConfig) -> Result<InferenceBenchReport, Error>
     let mut sorted = times_ms.clone();
     sorted.sort_by(f64::total_cmp);
     let profile = if config.profile {
-        if config.backend.kind != BackendKind::Tract {
-            return Err(Error::InvalidRequest("--profile is for the tract backend".into()));
+        if config.backend.kind != BackendKind::Tract || contract.sparse.is_some() {
+            return Err(Error::InvalidRequest("--profile is for dense scenes on the tract backend".into()));
         }
-        let tract = TractBackend::new(&proto, &spec)?;
+        let (proto, _) = read_onnx(&bytes)?;
+        let tract = TractBackend::new(&proto, &dense_graph(contract))?;
         Some(tract.profile(&input, config.runs)?)
     } else {
         None
