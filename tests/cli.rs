@@ -1,4 +1,4 @@
-//! The `ascore localize` and `ascore eval` commands on real shared frames, through the binary.
+//! The `ascore localize`, `ascore eval` and `ascore bench inference` commands on real files, through the binary.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -136,4 +136,42 @@ fn eval_refuses_bad_datasets_with_a_message_and_a_failing_exit_code() {
         "0,525,320,240",
     ]);
     assert!(String::from_utf8_lossy(&bad_intrinsics.stderr).contains("error[invalid_intrinsics]"));
+}
+
+/// `ascore bench inference` on both bundled scenes (dense and sparse), with a real frame as the input: one JSON
+/// object with ordered, positive statistics; tract's profile for the dense one; a clear refusal of a bad backend.
+#[test]
+fn bench_inference_times_dense_and_sparse_scenes() {
+    let image = frames_dir().join("frame-000460.color.jpg");
+    for (scene, profile) in [("models/redkitchen.onnx", true), ("models/redkitchen-sparse.onnx", false)] {
+        let model = manifest_dir().join(scene);
+        let mut args =
+            vec!["bench", "inference", "--model", path(&model), "--runs", "3", "--image", path(&image)];
+        if profile {
+            args.push("--profile");
+        }
+        let output = ascore(&args);
+        assert!(output.status.success(), "{scene}: {}", String::from_utf8_lossy(&output.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&output.stdout).expect("one JSON object");
+        assert_eq!(
+            (report["backend"].as_str(), report["runs"].as_u64()),
+            (Some("tract"), Some(3)),
+            "{report}"
+        );
+        let (median, p95) =
+            (report["median_ms"].as_f64().expect("median"), report["p95_ms"].as_f64().expect("p95"));
+        assert!(median > 0.0 && p95 >= median, "{report}");
+        assert_eq!(report["input_hw"], serde_json::json!([120, 160]));
+        if profile {
+            let ops = report["profile"]["ops"].as_array().expect("profile");
+            assert!(
+                ops.iter().any(|op| op["op"].as_str().is_some_and(|name| name.contains("MatMul"))),
+                "{ops:?}"
+            );
+        }
+    }
+    let model = manifest_dir().join("models/redkitchen.onnx");
+    let output = ascore(&["bench", "inference", "--model", path(&model), "--backend", "onnx"]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("invalid_config"));
 }
