@@ -226,7 +226,14 @@ impl ServeConfig {
             workers,
             queue_depth: raw.queue_depth.unwrap_or(16),
             inference: BackendOptions {
-                kind: BackendKind::parse(raw.inference_backend.as_deref().unwrap_or("tract"))?,
+                kind: match BackendKind::parse(raw.inference_backend.as_deref().unwrap_or("tract"))? {
+                    BackendKind::Ort if !cfg!(feature = "ort") => {
+                        return Err(Error::Config(
+                            "inference_backend \"ort\" needs a build with `--features ort`".into(),
+                        ));
+                    }
+                    kind => kind,
+                },
                 // By default the cores are shared out: `workers` queries at once, each using cores / workers
                 // threads (1 with the default workers = cores).
                 threads: positive(
@@ -280,6 +287,11 @@ mod tests {
         let file: RawConfig =
             toml::from_str("workers = 1\ninference_backend = \"ort\"\ninference_device = \"cuda\"")
                 .expect("toml");
+        if !cfg!(feature = "ort") {
+            let error = ServeConfig::from_raw(file).expect_err("no ONNX Runtime in this build");
+            assert!(error.to_string().contains("--features ort"), "{error}");
+            return;
+        }
         let config = ServeConfig::from_raw(file).expect("valid");
         assert_eq!((config.inference.kind, config.inference.device), (BackendKind::Ort, Device::Cuda));
         let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);

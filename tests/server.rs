@@ -923,3 +923,22 @@ fn shutdown_drains_a_query_in_flight() {
     assert_eq!(query.join().expect("query thread").expect("answered"), 200, "the in-flight query finished");
     assert!(std::net::TcpStream::connect(address).is_err(), "no longer accepting connections");
 }
+
+/// A runtime that cannot start would fail every scene; the server refuses to start instead of serving none.
+/// (This test binary never starts ONNX Runtime otherwise: its environment is process-wide and set once.)
+#[cfg(feature = "ort")]
+#[test]
+fn an_inference_runtime_that_cannot_start_stops_the_server_instead_of_serving_nothing() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(dir.path().join("redkitchen.onnx"), demo_model()).expect("scene file");
+    let raw = RawConfig {
+        scenes: Some(dir.path().to_path_buf()),
+        inference_backend: Some("ort".into()),
+        ort_library: Some("/nonexistent/libonnxruntime.so".into()),
+        ..RawConfig::default()
+    };
+    let config = ServeConfig::from_raw(raw).expect("a valid configuration");
+    let error = AppState::open(config).expect_err("no ONNX Runtime library there");
+    assert_eq!(error.code(), "invalid_config");
+    assert!(error.to_string().contains("/nonexistent/libonnxruntime.so"), "{error}");
+}

@@ -51,6 +51,11 @@ impl AppState {
         }
         let store = SceneStore::open(&config.scenes_dir)?;
         let (registry, failures) = SceneRegistry::open(store, config.inference.clone())?;
+        // A scene that does not load is skipped, but a runtime that cannot start (no ONNX Runtime library, no
+        // CUDA provider) would fail every scene: that stops the server instead of serving nothing.
+        if let Some((id, error)) = failures.iter().find(|(_, e)| e.code() == "invalid_config") {
+            return Err(Error::Config(format!("scene {id}: {error}")));
+        }
         for (id, error) in failures {
             tracing::error!(scene = %id, code = error.code(), %error, "scene not loaded");
         }

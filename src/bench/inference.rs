@@ -4,9 +4,9 @@
 //! selection, bilinear sampling and the head.
 //!
 //! The input is a real frame through the server's preprocessing when `--image` is given, else a fixed
-//! pseudo-random image (seed 0): inference time does not depend on the pixel values. Prints one JSON object:
-//! `{"model", "backend", "threads", "concurrency", "runs", "median_ms", "p95_ms", "mean_ms", "throughput_per_s"}`
-//! and, with `--profile` (tract only), the time per tract operator kind.
+//! pseudo-random image (xorshift32 from 0x9E3779B9): inference time does not depend on the pixel values. Prints
+//! one JSON object, [`InferenceBenchReport`], and with `--profile` (dense scenes on tract) the time per tract
+//! operator kind and the slowest nodes.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -61,7 +61,7 @@ pub struct InferenceBenchReport {
     /// Process CPU time (user + system, every thread) per timed inference, ms, from `/proc/self/stat` (Linux;
     /// 10 ms ticks over the whole window). On a shared machine this moves less than wall time.
     pub cpu_ms_per_run: Option<f64>,
-    /// Time to parse the file and build the plan (or sessions), ms.
+    /// Time to parse the file, build the plans (or sessions) and run the warm-up inference, ms.
     pub build_ms: f64,
     /// tract's time per operator kind, when asked.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -107,12 +107,18 @@ pub fn run(config: &InferenceBenchConfig) -> Result<InferenceBenchReport, Error>
         crate::model::set_inference_threads(config.backend.threads);
     }
     let start = Instant::now();
+    if config.profile && config.backend.kind != BackendKind::Tract {
+        return Err(Error::InvalidRequest("--profile is for the tract backend".into()));
+    }
     let mut options = config.backend.clone();
     options.sessions = config.concurrency;
     // The scene model as the server builds it: one plan (dense) or two (sparse: image graph and head).
     let model = SceneModel::from_onnx_bytes(&bytes, &options)?;
     let build_ms = start.elapsed().as_secs_f64() * 1e3;
     let contract = &model.contract;
+    if config.profile && contract.sparse.is_some() {
+        return Err(Error::InvalidRequest("--profile is for dense scenes".into()));
+    }
     let input = match &config.image {
         Some(path) => {
             let image_bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
@@ -130,10 +136,11 @@ pub fn run(config: &InferenceBenchConfig) -> Result<InferenceBenchReport, Error>
         let clients: Vec<_> = (0..config.concurrency)
             .map(|_| {
                 scope.spawn(|| -> Result<(Vec<f64>, Instant, Instant), Error> {
-                    for _ in 0..config.warmup {
-                        model.correspondences(&input)?;
-                    }
+                    let warm: Result<(), Error> =
+                        (0..config.warmup).try_for_each(|_| model.correspondences(&input).map(drop));
+                    // Every client reaches the barrier, even after a failed warm-up, so no thread waits forever.
                     barrier.wait();
+                    warm?;
                     let first = Instant::now();
                     let mut times = Vec::with_capacity(config.runs);
                     for _ in 0..config.runs {
@@ -170,9 +177,6 @@ pub fn run(config: &InferenceBenchConfig) -> Result<InferenceBenchReport, Error>
     let mut sorted = times_ms.clone();
     sorted.sort_by(f64::total_cmp);
     let profile = if config.profile {
-        if config.backend.kind != BackendKind::Tract || contract.sparse.is_some() {
-            return Err(Error::InvalidRequest("--profile is for dense scenes on the tract backend".into()));
-        }
         let (proto, _) = read_onnx(&bytes)?;
         let tract = TractBackend::new(&proto, &dense_graph(contract))?;
         Some(tract.profile(&input, config.runs)?)

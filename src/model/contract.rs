@@ -20,6 +20,9 @@ const CELL_CENTRE: &str = "8j+4,8i+4";
 const NORMALISATION: &str = "x/255*2-1";
 /// Most keypoints a sparse contract may ask for (the paper's SuperPoint setting is 4096).
 const MAX_KEYPOINTS: usize = 16_384;
+/// Longest descriptor a sparse contract may declare (the paper's models use 256 and 512); with
+/// [`MAX_KEYPOINTS`] it bounds the head's input at 64 MiB.
+const MAX_DESCRIPTOR_DIM: usize = 1024;
 
 /// The network input.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -157,9 +160,9 @@ fn sparse_spec(c: &RawContract) -> Result<SparseSpec, Error> {
     }
     let (h, w) = (c.input.height, c.input.width);
     let dim = features.shape.get(1).copied().unwrap_or(0);
-    if features.shape != [1, dim, h / STRIDE, w / STRIDE] || dim == 0 {
+    if features.shape != [1, dim, h / STRIDE, w / STRIDE] || dim == 0 || dim > MAX_DESCRIPTOR_DIM {
         return invalid(format!(
-            "features shape {:?}, expected [1, D, {}, {}]",
+            "features shape {:?}, expected [1, D, {}, {}] with 1 <= D <= {MAX_DESCRIPTOR_DIM}",
             features.shape,
             h / STRIDE,
             w / STRIDE
@@ -307,8 +310,9 @@ mod tests {
         let contract = Contract::from_json(&sparse_json().to_string()).expect("valid");
         let sparse = contract.sparse.as_ref().expect("sparse");
         assert_eq!((sparse.detector.max_keypoints, sparse.descriptor_dim()), (512, 128));
-        let cases: [(&str, serde_json::Value); 4] = [
+        let cases: [(&str, serde_json::Value); 5] = [
             ("/features/shape", serde_json::json!([1, 128, 16, 20])),
+            ("/features/shape", serde_json::json!([1, 1_000_000, 15, 20])),
             ("/head/shape", serde_json::json!([256, 128])),
             ("/output/shape", serde_json::json!([1, 3, 15, 20])),
             ("/detector/kind", "superpoint".into()),

@@ -19,6 +19,16 @@ pub fn cut(proto: &ModelProto, input: &str, outputs: &[&str]) -> Result<ModelPro
     if !graph_inputs.contains(input) {
         return Err(invalid(format!("the graph has no input {input:?}")));
     }
+    // A control-flow node's subgraphs may read outer values that its inputs do not list; the walk below could
+    // not see them, so such graphs are refused (the trainer exports none).
+    let has_subgraph =
+        |n: &&tract_onnx::pb::NodeProto| n.attribute.iter().any(|a| a.g.is_some() || !a.graphs.is_empty());
+    if let Some(node) = graph.node.iter().find(has_subgraph) {
+        return Err(invalid(format!(
+            "node {:?} ({}) has subgraphs; such a graph cannot be cut",
+            node.name, node.op_type
+        )));
+    }
     // Walk back from the outputs: a node is kept when it produces a needed value.
     let mut needed: HashSet<String> = outputs.iter().map(|s| (*s).to_owned()).collect();
     let mut keep = vec![false; graph.node.len()];
@@ -52,11 +62,15 @@ pub fn cut(proto: &ModelProto, input: &str, outputs: &[&str]) -> Result<ModelPro
             )));
         }
     }
+    // Built field by field: cloning the whole graph would copy every weight first.
     let mut graph_out = GraphProto {
+        name: graph.name.clone(),
+        doc_string: graph.doc_string.clone(),
         node: graph.node.iter().zip(&keep).filter(|(_, k)| **k).map(|(n, _)| n.clone()).collect(),
         initializer: graph.initializer.iter().filter(|t| needed.contains(&t.name)).cloned().collect(),
         input: graph.input.iter().filter(|v| v.name == input).cloned().collect(),
-        ..graph.clone()
+        value_info: graph.value_info.clone(),
+        ..GraphProto::default()
     };
     graph_out.output = Vec::with_capacity(outputs.len());
     for output in outputs {

@@ -3,7 +3,8 @@
 //! that turns a decoded photo into the network's input ([`preprocess`]).
 //!
 //! [`SceneModel::from_onnx_bytes`] is the one way a model enters the server: parse, check the contract, build
-//! a plan at the contract's fixed input size, run a warm-up inference and check its output shape.
+//! the plans at the contract's fixed shapes (one for a dense scene; for a sparse one, the image graph and the
+//! head), run a warm-up inference and check the output shapes.
 
 mod backend;
 mod contract;

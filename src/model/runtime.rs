@@ -43,8 +43,6 @@ pub struct Correspondences {
     pub pixels: Vec<Vector2<f64>>,
     /// Their scene coordinates.
     pub points_world: Vec<Vector3<f64>>,
-    /// Dense: the cells; sparse: the keypoints detected (before dropping non-finite coordinates).
-    pub candidates: usize,
 }
 
 impl Correspondences {
@@ -182,8 +180,10 @@ impl SceneModel {
                 let mut descriptors = sample_bilinear(&features_dhw, dim, rows, cols, stride, &keypoints);
                 // The head's batch is fixed at max_keypoints: unused rows are zeros, their outputs ignored.
                 descriptors.resize(head_input_len(contract), 0.0);
-                let coords_n3 = head.run(&descriptors)?.pop().unwrap_or_default();
-                found.candidates = keypoints.len();
+                let coords_n3 = head
+                    .run(&descriptors)?
+                    .pop()
+                    .ok_or_else(|| Error::Inference("the head returned no output".into()))?;
                 for (n, [x, y]) in keypoints.iter().enumerate() {
                     let point = Vector3::new(coords_n3[3 * n], coords_n3[3 * n + 1], coords_n3[3 * n + 2]);
                     found.push(Vector2::new(f64::from(*x), f64::from(*y)), point.cast());
@@ -192,7 +192,6 @@ impl SceneModel {
             _ => {
                 let coords_b3hw = self.infer(input_b1hw)?;
                 let cells = rows * cols;
-                found.candidates = cells;
                 for i in 0..rows {
                     for j in 0..cols {
                         let k = i * cols + j;
