@@ -136,32 +136,7 @@ def _run(args) -> int:
         print(f"{folder}: {len(manifest['frames'])} frames, {manifest['valid_cell_fraction']:.1%} cells valid")
         return 0
     if args.command == "train":
-        if _is_sparse_cache(args.cache):
-            return _train_sparse(args)
-        from .train import TrainConfig, train
-
-        config = TrainConfig(
-            cache=args.cache,
-            out_dir=args.out,
-            preset=args.preset or "cpu-small",
-            iterations=args.iterations,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            schedule=args.schedule,
-            seed=args.seed,
-            device=args.device,
-            precision=args.precision,
-            augment=not args.no_augment,
-            workers=args.workers,
-            threads=args.threads,
-            checkpoint_every=args.checkpoint_every,
-            resume=args.resume,
-            stop_at=args.stop_at,
-        )
-        summary = train(config)
-        last = summary["losses_m"][-1] if summary["losses_m"] else None
-        print(f"{summary['checkpoint']}: {summary['iterations']} iterations, last loss {last} m")
-        return 0
+        return _train(args)
     if args.command == "export":
         return _export(args)
     if args.command == "evaluate":
@@ -221,12 +196,7 @@ def _export(args) -> int:
     model = model_from_checkpoint(payload)
     height = args.height or payload["resolution"][0]
     width = args.width or payload["resolution"][1]
-    accuracy = None
-    if args.accuracy:
-        try:
-            accuracy = json.loads(Path(args.accuracy).read_text())["summary"]
-        except (OSError, ValueError, KeyError) as error:
-            raise AscoreError(f"{args.accuracy}: not an evaluate JSON ({error})") from None
+    accuracy = _read_accuracy(args)
     training = {
         **payload["training_data"],
         "iterations": payload["iteration"],
@@ -258,13 +228,20 @@ def _is_sparse_cache(folder: str) -> bool:
         return False  # the dense path reports a missing or bad manifest
 
 
-def _train_sparse(args) -> int:
-    from .train_sparse import SparseTrainConfig, train_sparse
+def _train(args) -> int:
+    """Dense or sparse training, chosen by the cache's manifest; the two configs take the same options."""
+    sparse = _is_sparse_cache(args.cache)
+    if sparse:
+        from .train_sparse import SparseTrainConfig as Config
+        from .train_sparse import train_sparse as run
+    else:
+        from .train import TrainConfig as Config
+        from .train import train as run
 
-    config = SparseTrainConfig(
+    config = Config(
         cache=args.cache,
         out_dir=args.out,
-        preset=args.preset or "cpu-small-sparse",
+        preset=args.preset or ("cpu-small-sparse" if sparse else "cpu-small"),
         iterations=args.iterations,
         batch_size=args.batch_size,
         lr=args.lr,
@@ -279,21 +256,27 @@ def _train_sparse(args) -> int:
         resume=args.resume,
         stop_at=args.stop_at,
     )
-    summary = train_sparse(config)
+    summary = run(config)
     last = summary["losses_m"][-1] if summary["losses_m"] else None
-    print(f"{summary['checkpoint']}: sparse, {summary['iterations']} iterations, last loss {last} m")
+    mode = "sparse, " if sparse else ""
+    print(f"{summary['checkpoint']}: {mode}{summary['iterations']} iterations, last loss {last} m")
     return 0
+
+
+def _read_accuracy(args) -> dict | None:
+    """The summary of the `evaluate` JSON named by --accuracy, for the contract."""
+    if not args.accuracy:
+        return None
+    try:
+        return json.loads(Path(args.accuracy).read_text())["summary"]
+    except (OSError, ValueError, KeyError) as error:
+        raise AscoreError(f"{args.accuracy}: not an evaluate JSON ({error})") from None
 
 
 def _export_sparse(args, payload: dict) -> int:
     from .sparse import export_sparse_checkpoint
 
-    accuracy = None
-    if args.accuracy:
-        try:
-            accuracy = json.loads(Path(args.accuracy).read_text())["summary"]
-        except (OSError, ValueError, KeyError) as error:
-            raise AscoreError(f"{args.accuracy}: not an evaluate JSON ({error})") from None
+    accuracy = _read_accuracy(args)
     contract, differences = export_sparse_checkpoint(payload, args.out, args.height, args.width, accuracy)
     parity = ", ".join(f"{name} {value:.2e}" for name, value in differences.items())
     print(f"{args.out}: sparse, {contract['architecture']['parameters']} parameters, ONNX Runtime parity {parity}")

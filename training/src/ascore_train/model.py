@@ -175,20 +175,20 @@ class CoordinateHead(nn.Module):
         return x_bdhw
 
 
-class AScoreNet(nn.Module):
-    """The dense A-SCoRe model: image_b1hw in [-1, 1] -> coords_b3hw in metres, world frame, stride 8."""
+class AttentionEncoder(nn.Module):
+    """What dense and sparse A-SCoRe share: the SuperPoint-like trunk (stride 8), the self-attention layers over the
+    cells, and the scene offset buffer. Subclasses add their head; their state-dict keys stay `trunk.*`,
+    `layers.*` and `scene_centre_xyz_m`."""
 
     stride = 8
 
-    def __init__(self, preset: Preset | str):
+    def __init__(self, preset: Preset):
         super().__init__()
-        self.preset = get_preset(preset) if isinstance(preset, str) else preset
-        dim = self.preset.feature_dim
-        self.trunk = SuperPointTrunk(self.preset)
+        self.preset = preset
+        self.trunk = SuperPointTrunk(preset)
         self.layers = nn.ModuleList(
-            AttentionalLayer(dim, self.preset.heads) for _ in range(self.preset.attention_layers)
+            AttentionalLayer(preset.feature_dim, preset.heads) for _ in range(preset.attention_layers)
         )
-        self.head = CoordinateHead(dim, self.preset.head_widths)
         # Mean of the training coordinates, metres, world frame; the head predicts coordinates relative to it.
         self.register_buffer("scene_centre_xyz_m", torch.zeros(3))
 
@@ -199,13 +199,25 @@ class AScoreNet(nn.Module):
             if isinstance(module, MultiHeadAttention):
                 module.impl = impl
 
-    def forward(self, image_b1hw: torch.Tensor) -> torch.Tensor:
+    def encode(self, image_b1hw: torch.Tensor) -> torch.Tensor:
+        """image_b1hw in [-1, 1] -> the attention output per cell, [B, D, H/8, W/8]."""
         features_bdhw = self.trunk(image_b1hw)
         b, d, h, w = features_bdhw.shape
         x_bdn = features_bdhw.reshape(b, d, h * w)
         for layer in self.layers:
             x_bdn = layer(x_bdn)
-        relative_b3hw = self.head(x_bdn.reshape(b, d, h, w))
+        return x_bdn.reshape(b, d, h, w)
+
+
+class AScoreNet(AttentionEncoder):
+    """The dense A-SCoRe model: image_b1hw in [-1, 1] -> coords_b3hw in metres, world frame, stride 8."""
+
+    def __init__(self, preset: Preset | str):
+        super().__init__(get_preset(preset) if isinstance(preset, str) else preset)
+        self.head = CoordinateHead(self.preset.feature_dim, self.preset.head_widths)
+
+    def forward(self, image_b1hw: torch.Tensor) -> torch.Tensor:
+        relative_b3hw = self.head(self.encode(image_b1hw))
         # In fp32 even under autocast: bf16 would round a coordinate of a few metres to centimetres.
         return relative_b3hw.float() + self.scene_centre_xyz_m.float().reshape(1, 3, 1, 1)
 

@@ -37,7 +37,7 @@ from torch import nn
 from .contract import INPUT_NAME, OUTPUT_NAME, onnx_session, set_contract
 from .detector import DetectorConfig, HarrisDetector, normalise_image, select_keypoints
 from .errors import ExportError
-from .model import AttentionalLayer, MultiHeadAttention, Preset, SuperPointTrunk
+from .model import AttentionEncoder, MultiHeadAttention, Preset
 
 STRIDE = 8
 OPSET = 17
@@ -138,39 +138,17 @@ class KeypointHead(nn.Module):
             return self.layers[-1](x_nd.float())
 
 
-class SparseNet(nn.Module):
+class SparseNet(AttentionEncoder):
     """The sparse A-SCoRe model. `features(image_b1hw)` -> L2-normalised attention features [B, D, H/8, W/8];
     `coordinates(descriptors_..d)` -> world coordinates [..., 3] (metres, offset added); `forward(image,
     keypoints_bn2_px)` chains them through `sample_bilinear`."""
 
-    stride = STRIDE
-
     def __init__(self, preset: Preset | str):
-        super().__init__()
-        self.preset = get_sparse_preset(preset) if isinstance(preset, str) else preset
-        dim = self.preset.feature_dim
-        self.trunk = SuperPointTrunk(self.preset)
-        self.layers = nn.ModuleList(
-            AttentionalLayer(dim, self.preset.heads) for _ in range(self.preset.attention_layers)
-        )
-        self.head = KeypointHead(dim, self.preset.head_widths)
-        # Mean of the training points, metres, world frame; the head predicts coordinates relative to it.
-        self.register_buffer("scene_centre_xyz_m", torch.zeros(3))
-
-    def set_attention_impl(self, impl: str) -> None:
-        if impl not in ("sdpa", "matmul"):
-            raise ValueError(f"unknown attention implementation {impl!r}")
-        for module in self.modules():
-            if isinstance(module, MultiHeadAttention):
-                module.impl = impl
+        super().__init__(get_sparse_preset(preset) if isinstance(preset, str) else preset)
+        self.head = KeypointHead(self.preset.feature_dim, self.preset.head_widths)
 
     def features(self, image_b1hw: torch.Tensor) -> torch.Tensor:
-        features_bdhw = self.trunk(image_b1hw)
-        b, d, h, w = features_bdhw.shape
-        x_bdn = features_bdhw.reshape(b, d, h * w)
-        for layer in self.layers:
-            x_bdn = layer(x_bdn)
-        return l2_normalise_cells(x_bdn.reshape(b, d, h, w))
+        return l2_normalise_cells(self.encode(image_b1hw))
 
     def coordinates(self, descriptors_nd: torch.Tensor) -> torch.Tensor:
         relative_n3 = self.head(descriptors_nd)

@@ -187,6 +187,94 @@ def model_from_checkpoint(payload: dict) -> AScoreNet:
     return model
 
 
+def prepare_optimisation(
+    model: torch.nn.Module, device: torch.device, lr: float, needs_scaler: bool, payload: dict | None
+) -> tuple[torch.optim.Optimizer, torch.amp.GradScaler | None]:
+    """Both modes' optimiser: the model moved to `device` in training mode with the SDPA attention, Adam with the
+    reference's eps and betas (0.9, 0.999), a gradient scaler for fp16 autocast, and their states from `payload`
+    when resuming."""
+    model.to(device).train()
+    model.set_attention_impl("sdpa")
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr, betas=(0.9, 0.999), eps=1e-8)
+    scaler = torch.amp.GradScaler("cuda") if needs_scaler else None
+    if payload is not None:
+        optimizer.load_state_dict(payload["optimizer"])
+        if scaler is not None and payload.get("scaler"):
+            scaler.load_state_dict(payload["scaler"])
+    return optimizer, scaler
+
+
+def optimisation_loop(
+    loader,
+    forward,
+    model,
+    optimizer,
+    scaler,
+    schedule,
+    config,
+    start,
+    payload,
+    out_dir,
+    make_payload,
+    device,
+    autocast_dtype,
+    desc,
+) -> dict:
+    """The loop both modes share. Per batch: the learning rate from `schedule`, `forward(batch, precision_context)`
+    -> (loss, per-target errors in metres), the optimiser step (through `scaler` when there is one), a line in
+    train_log.jsonl and a checkpoint (`make_payload(next_iteration, last_loss)`) every `config.checkpoint_every`
+    iterations and at the end. Returns the run's summary."""
+    ckpt_file = checkpoint_path(out_dir)
+    log_file = (out_dir / "train_log.jsonl").open("a" if payload is not None else "w")  # a fresh run starts anew
+    losses: list[float] = []
+    started = time.time()
+    bar = tqdm(total=config.iterations, initial=start, disable=not config.progress, unit="it", desc=desc)
+    iteration = start
+    last_loss = payload.get("last_loss_m") if payload else None
+    try:
+        for batch in loader:
+            lr = schedule(iteration, config.iterations, config.lr)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            precision_context = (
+                torch.autocast(device.type, dtype=autocast_dtype) if autocast_dtype is not None else nullcontext()
+            )
+            loss, errors = forward(batch, precision_context)
+            optimizer.zero_grad(set_to_none=True)
+            if scaler is not None:
+                scaler.scale(loss).backward()
+                scaler.step(optimizer)
+                scaler.update()
+            else:
+                loss.backward()
+                optimizer.step()
+            last_loss = float(loss.detach())
+            median_cm = float(errors.detach().median()) * 100 if errors.numel() else float("nan")
+            losses.append(last_loss)
+            iteration += 1
+            log_file.write(json.dumps({"iteration": iteration, "loss_m": last_loss, "median_cm": median_cm, "lr": lr}))
+            log_file.write("\n")
+            bar.set_postfix(loss=f"{last_loss:.3f}m", median=f"{median_cm:.1f}cm", lr=f"{lr:.1e}")
+            bar.update(1)
+            if config.checkpoint_every and iteration % config.checkpoint_every == 0:
+                save_checkpoint(ckpt_file, make_payload(iteration, last_loss))
+                log_file.flush()
+    finally:
+        bar.close()
+        log_file.close()
+    save_checkpoint(ckpt_file, make_payload(iteration, last_loss))
+    elapsed = time.time() - started
+    run_iterations = iteration - start
+    return {
+        "checkpoint": str(ckpt_file),
+        "iterations": iteration,
+        "losses_m": losses,
+        "seconds": elapsed,
+        "seconds_per_iteration": elapsed / run_iterations if run_iterations else None,
+        "parameters": count_parameters(model),
+    }
+
+
 def train(config: TrainConfig) -> dict:
     """Run (or resume) training; returns a summary. Writes checkpoint.pt and train_log.jsonl in out_dir."""
     out_dir = Path(config.out_dir)
@@ -216,14 +304,7 @@ def train(config: TrainConfig) -> dict:
     else:
         centre = scene_centre_xyz_m(samples)
         model.scene_centre_xyz_m.copy_(torch.from_numpy(centre).float())
-    model.to(device).train()
-    model.set_attention_impl("sdpa")
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=(0.9, 0.999), eps=1e-8)
-    scaler = torch.amp.GradScaler("cuda") if needs_scaler else None
-    if payload is not None:
-        optimizer.load_state_dict(payload["optimizer"])
-        if scaler is not None and payload.get("scaler"):
-            scaler.load_state_dict(payload["scaler"])
+    optimizer, scaler = prepare_optimisation(model, device, config.lr, needs_scaler, payload)
 
     end = min(config.iterations, config.stop_at) if config.stop_at is not None else config.iterations
     schedule = scaled_lr_at if config.schedule == "scaled" else lr_at
@@ -259,55 +340,25 @@ def train(config: TrainConfig) -> dict:
             "hardware": {"device": str(device), "platform": platform.platform(), "torch": torch.__version__},
         }
 
-    log_file = (out_dir / "train_log.jsonl").open("a" if payload is not None else "w")  # a fresh run starts anew
-    losses: list[float] = []
-    started = time.time()
-    bar = tqdm(total=config.iterations, initial=start, disable=not config.progress, unit="it", desc="train")
-    iteration = start
-    last_loss = payload.get("last_loss_m") if payload else None
-    try:
-        for images_b1hw, coords_b3hw, valid_bhw in loader:
-            lr = schedule(iteration, config.iterations, config.lr)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            images_b1hw = images_b1hw.to(device, non_blocking=True)
-            coords_b3hw = coords_b3hw.to(device, non_blocking=True)
-            valid_bhw = valid_bhw.to(device, non_blocking=True)
-            precision_context = (
-                torch.autocast(device.type, dtype=autocast_dtype) if autocast_dtype is not None else nullcontext()
-            )
-            with precision_context:
-                pred_b3hw = model(images_b1hw)
-            loss, errors = coordinate_loss(pred_b3hw, coords_b3hw, valid_bhw)
-            optimizer.zero_grad(set_to_none=True)
-            if scaler is not None:
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                loss.backward()
-                optimizer.step()
-            last_loss = float(loss.detach())
-            median_cm = float(errors.detach().median()) * 100 if errors.numel() else float("nan")
-            losses.append(last_loss)
-            iteration += 1
-            log_file.write(json.dumps({"iteration": iteration, "loss_m": last_loss, "median_cm": median_cm, "lr": lr}))
-            log_file.write("\n")
-            bar.set_postfix(loss=f"{last_loss:.3f}m", median=f"{median_cm:.1f}cm", lr=f"{lr:.1e}")
-            bar.update(1)
-            if config.checkpoint_every and iteration % config.checkpoint_every == 0:
-                save_checkpoint(ckpt_file, make_payload(iteration, last_loss))
-    finally:
-        bar.close()
-        log_file.close()
-    save_checkpoint(ckpt_file, make_payload(iteration, last_loss))
-    elapsed = time.time() - started
-    run_iterations = iteration - start
-    return {
-        "checkpoint": str(ckpt_file),
-        "iterations": iteration,
-        "losses_m": losses,
-        "seconds": elapsed,
-        "seconds_per_iteration": elapsed / run_iterations if run_iterations else None,
-        "parameters": count_parameters(model),
-    }
+    def forward(batch, precision_context):
+        images_b1hw, coords_b3hw, valid_bhw = (t.to(device, non_blocking=True) for t in batch)
+        with precision_context:
+            pred_b3hw = model(images_b1hw)
+        return coordinate_loss(pred_b3hw, coords_b3hw, valid_bhw)
+
+    return optimisation_loop(
+        loader,
+        forward,
+        model,
+        optimizer,
+        scaler,
+        schedule,
+        config,
+        start,
+        payload,
+        out_dir,
+        make_payload,
+        device,
+        autocast_dtype,
+        "train",
+    )

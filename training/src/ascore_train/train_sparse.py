@@ -16,17 +16,13 @@ model. Checkpoints are train.py's format (version 1) with "mode": "sparse" and t
 
 from __future__ import annotations
 
-import json
 import platform
-import time
-from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from .detector import DetectorConfig
 from .errors import CheckpointError
@@ -41,7 +37,8 @@ from .train import (
     coordinate_loss,
     load_checkpoint,
     lr_at,
-    save_checkpoint,
+    optimisation_loop,
+    prepare_optimisation,
     scaled_lr_at,
 )
 
@@ -187,14 +184,7 @@ def train_sparse(config: SparseTrainConfig) -> dict:
         start = int(payload["iteration"])
     else:
         model.scene_centre_xyz_m.copy_(torch.from_numpy(sparse_scene_centre_xyz_m(samples)).float())
-    model.to(device).train()
-    model.set_attention_impl("sdpa")
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=(0.9, 0.999), eps=1e-8)
-    scaler = torch.amp.GradScaler("cuda") if needs_scaler else None
-    if payload is not None:
-        optimizer.load_state_dict(payload["optimizer"])
-        if scaler is not None and payload.get("scaler"):
-            scaler.load_state_dict(payload["scaler"])
+    optimizer, scaler = prepare_optimisation(model, device, config.lr, needs_scaler, payload)
 
     end = min(config.iterations, config.stop_at) if config.stop_at is not None else config.iterations
     schedule = scaled_lr_at if config.schedule == "scaled" else lr_at
@@ -235,57 +225,25 @@ def train_sparse(config: SparseTrainConfig) -> dict:
             "hardware": {"device": str(device), "platform": platform.platform(), "torch": torch.__version__},
         }
 
-    log_file = (out_dir / "train_log.jsonl").open("a" if payload is not None else "w")
-    losses: list[float] = []
-    started = time.time()
-    bar = tqdm(total=config.iterations, initial=start, disable=not config.progress, unit="it", desc="train-sparse")
-    iteration = start
-    last_loss = payload.get("last_loss_m") if payload else None
-    try:
-        for images_b1hw, keypoints_bn2, points_bn3, valid_bn in loader:
-            lr = schedule(iteration, config.iterations, config.lr)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            images_b1hw = images_b1hw.to(device, non_blocking=True)
-            keypoints_bn2 = keypoints_bn2.to(device, non_blocking=True)
-            points_bn3 = points_bn3.to(device, non_blocking=True)
-            valid_bn = valid_bn.to(device, non_blocking=True)
-            precision_context = (
-                torch.autocast(device.type, dtype=autocast_dtype) if autocast_dtype is not None else nullcontext()
-            )
-            with precision_context:
-                pred_bn3 = model.coordinates(sample_bilinear(model.features(images_b1hw), keypoints_bn2))
-            loss, errors = sparse_coordinate_loss(pred_bn3, points_bn3, valid_bn)
-            optimizer.zero_grad(set_to_none=True)
-            if scaler is not None:
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                loss.backward()
-                optimizer.step()
-            last_loss = float(loss.detach())
-            median_cm = float(errors.detach().median()) * 100 if errors.numel() else float("nan")
-            losses.append(last_loss)
-            iteration += 1
-            record = {"iteration": iteration, "loss_m": last_loss, "median_cm": median_cm, "lr": lr}
-            log_file.write(json.dumps(record) + "\n")
-            bar.set_postfix(loss=f"{last_loss:.3f}m", median=f"{median_cm:.1f}cm", lr=f"{lr:.1e}")
-            bar.update(1)
-            if config.checkpoint_every and iteration % config.checkpoint_every == 0:
-                save_checkpoint(ckpt_file, make_payload(iteration, last_loss))
-                log_file.flush()
-    finally:
-        bar.close()
-        log_file.close()
-    save_checkpoint(ckpt_file, make_payload(iteration, last_loss))
-    elapsed = time.time() - started
-    run_iterations = iteration - start
-    return {
-        "checkpoint": str(ckpt_file),
-        "iterations": iteration,
-        "losses_m": losses,
-        "seconds": elapsed,
-        "seconds_per_iteration": elapsed / run_iterations if run_iterations else None,
-        "parameters": count_parameters(model),
-    }
+    def forward(batch, precision_context):
+        images_b1hw, keypoints_bn2, points_bn3, valid_bn = (t.to(device, non_blocking=True) for t in batch)
+        with precision_context:
+            pred_bn3 = model.coordinates(sample_bilinear(model.features(images_b1hw), keypoints_bn2))
+        return sparse_coordinate_loss(pred_bn3, points_bn3, valid_bn)
+
+    return optimisation_loop(
+        loader,
+        forward,
+        model,
+        optimizer,
+        scaler,
+        schedule,
+        config,
+        start,
+        payload,
+        out_dir,
+        make_payload,
+        device,
+        autocast_dtype,
+        "train-sparse",
+    )
