@@ -205,25 +205,16 @@ def prepare_optimisation(
 
 
 def optimisation_loop(
-    loader,
-    forward,
-    model,
-    optimizer,
-    scaler,
-    schedule,
-    config,
-    start,
-    payload,
-    out_dir,
-    make_payload,
-    device,
-    autocast_dtype,
-    desc,
+    config: TrainConfig, loader, forward, model, optimizer, scaler, precision, start: int, payload, make_payload, desc
 ) -> dict:
-    """The loop both modes share. Per batch: the learning rate from `schedule`, `forward(batch, precision_context)`
-    -> (loss, per-target errors in metres), the optimiser step (through `scaler` when there is one), a line in
-    train_log.jsonl and a checkpoint (`make_payload(next_iteration, last_loss)`) every `config.checkpoint_every`
-    iterations and at the end. Returns the run's summary."""
+    """The loop both modes share. Per batch: the learning rate from `config.schedule`,
+    `forward(batch, precision_context)` -> (loss, per-target errors in metres), the optimiser step (through
+    `scaler` when there is one), a line in train_log.jsonl and a checkpoint (`make_payload(next_iteration,
+    last_loss)`) every `config.checkpoint_every` iterations and at the end. `precision` is (device, autocast dtype
+    or None). Returns the run's summary."""
+    device, autocast_dtype = precision
+    schedule = scaled_lr_at if config.schedule == "scaled" else lr_at
+    out_dir = Path(config.out_dir)
     ckpt_file = checkpoint_path(out_dir)
     log_file = (out_dir / "train_log.jsonl").open("a" if payload is not None else "w")  # a fresh run starts anew
     losses: list[float] = []
@@ -307,7 +298,6 @@ def train(config: TrainConfig) -> dict:
     optimizer, scaler = prepare_optimisation(model, device, config.lr, needs_scaler, payload)
 
     end = min(config.iterations, config.stop_at) if config.stop_at is not None else config.iterations
-    schedule = scaled_lr_at if config.schedule == "scaled" else lr_at
     if config.schedule not in ("scaled", "paper"):
         raise CheckpointError(f"unknown schedule {config.schedule!r}; use scaled or paper")
     dataset = TrainingSamples(samples, AugmentConfig() if config.augment else None)
@@ -347,18 +337,15 @@ def train(config: TrainConfig) -> dict:
         return coordinate_loss(pred_b3hw, coords_b3hw, valid_bhw)
 
     return optimisation_loop(
+        config,
         loader,
         forward,
         model,
         optimizer,
         scaler,
-        schedule,
-        config,
+        (device, autocast_dtype),
         start,
         payload,
-        out_dir,
         make_payload,
-        device,
-        autocast_dtype,
         "train",
     )

@@ -31,15 +31,14 @@ from .sparse import SparseNet, get_sparse_preset, sample_bilinear
 from .train import (
     CHECKPOINT_VERSION,
     BatchKeys,
+    TrainConfig,
     _autocast,
     _device,
     checkpoint_path,
     coordinate_loss,
     load_checkpoint,
-    lr_at,
     optimisation_loop,
     prepare_optimisation,
-    scaled_lr_at,
 )
 
 BRIGHTNESS_GREY = 20.0
@@ -119,24 +118,12 @@ def collate_padded(batch):
 
 
 @dataclass
-class SparseTrainConfig:
-    cache: str  # <cache>/sparse-<H>x<W> folder written by triangulate
-    out_dir: str
+class SparseTrainConfig(TrainConfig):
+    """The dense options, for a <cache>/sparse-<H>x<W> folder written by triangulate; augmentation is brightness and
+    contrast jitter only (nothing that moves pixels)."""
+
     preset: str = "cpu-small-sparse"
-    iterations: int = 1000
-    batch_size: int = 4
-    lr: float = 1e-4
-    schedule: str = "scaled"  # "scaled" (the paper's shape over N) or "paper" (absolute iteration counts)
-    seed: int = 0
-    device: str = "auto"  # auto | cpu | cuda
-    precision: str = "auto"  # auto (bf16 autocast on CPU, bf16/fp16 on CUDA) | fp32
-    augment: bool = True  # brightness/contrast jitter only
     workers: int = 0
-    checkpoint_every: int = 200
-    resume: bool = False
-    stop_at: int | None = None
-    threads: int | None = None
-    progress: bool = True
 
 
 def _detector_of(manifest: dict) -> dict:
@@ -187,7 +174,6 @@ def train_sparse(config: SparseTrainConfig) -> dict:
     optimizer, scaler = prepare_optimisation(model, device, config.lr, needs_scaler, payload)
 
     end = min(config.iterations, config.stop_at) if config.stop_at is not None else config.iterations
-    schedule = scaled_lr_at if config.schedule == "scaled" else lr_at
     dataset = SparseTrainingSamples(samples, config.augment)
     loader = DataLoader(
         dataset,
@@ -232,18 +218,15 @@ def train_sparse(config: SparseTrainConfig) -> dict:
         return sparse_coordinate_loss(pred_bn3, points_bn3, valid_bn)
 
     return optimisation_loop(
+        config,
         loader,
         forward,
         model,
         optimizer,
         scaler,
-        schedule,
-        config,
+        (device, autocast_dtype),
         start,
         payload,
-        out_dir,
         make_payload,
-        device,
-        autocast_dtype,
         "train-sparse",
     )
