@@ -30,7 +30,7 @@ import torch
 
 from .contract import CONTRACT_FORMAT, INPUT_NAME, OUTPUT_NAME, onnx_session, set_contract
 from .errors import ExportError
-from .model import AScoreNet, count_parameters, preset_summary
+from .model import AScoreNet, MultiHeadAttention, count_parameters, preset_summary
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4
@@ -76,6 +76,51 @@ def build_contract(
     return json.loads(json.dumps(contract))  # exactly what a reader gets back (tuples become lists)
 
 
+def check_export_size(height: int, width: int) -> None:
+    if height % AScoreNet.stride or width % AScoreNet.stride or height <= 0 or width <= 0:
+        raise ExportError(f"input size {width}x{height} must be positive multiples of {AScoreNet.stride}")
+
+
+def export_graph(
+    model: torch.nn.Module,
+    graph: torch.nn.Module,
+    inputs: tuple[torch.Tensor, ...],
+    input_names: list[str],
+    output_names: list[str],
+    path: str | Path,
+    contract: dict,
+) -> None:
+    """Both modes' export: `graph` (which runs `model`) traced at the inputs' fixed shapes with the legacy exporter
+    at opset 17, the attention switched to the plain MatMul/Softmax path for the trace and back after, and
+    `contract` embedded and checked."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    previous = {m: m.impl for m in model.modules() if isinstance(m, MultiHeadAttention)}
+    model.set_attention_impl("matmul")
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            # The legacy exporter is chosen on purpose (stack-notes: the dynamo one needs onnxscript).
+            warnings.simplefilter("ignore", DeprecationWarning)
+            torch.onnx.export(
+                graph,
+                inputs,
+                str(path),
+                input_names=input_names,
+                output_names=output_names,
+                opset_version=OPSET,
+                dynamo=False,
+                do_constant_folding=True,
+            )
+    finally:
+        for module, impl in previous.items():
+            module.impl = impl
+    onnx_model = onnx.load(str(path))
+    set_contract(onnx_model, contract)
+    onnx_model.producer_name = "ascore-train"
+    onnx.checker.check_model(onnx_model)
+    onnx.save(onnx_model, str(path))
+
+
 def export_onnx(
     model: AScoreNet,
     path: str | Path,
@@ -85,37 +130,11 @@ def export_onnx(
     accuracy: dict | None = None,
 ) -> dict:
     """Export `model` at a fixed input size; returns the embedded contract."""
-    if height % AScoreNet.stride or width % AScoreNet.stride or height <= 0 or width <= 0:
-        raise ExportError(f"input size {width}x{height} must be positive multiples of {AScoreNet.stride}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    check_export_size(height, width)
     model = model.cpu().float().eval()
-    previous = {m: m.impl for m in model.modules() if hasattr(m, "impl")}
-    model.set_attention_impl("matmul")
-    try:
-        dummy_b1hw = torch.zeros(1, 1, height, width)
-        with torch.no_grad(), warnings.catch_warnings():
-            # The legacy exporter is chosen on purpose (stack-notes: the dynamo one needs onnxscript).
-            warnings.simplefilter("ignore", DeprecationWarning)
-            torch.onnx.export(
-                model,
-                (dummy_b1hw,),
-                str(path),
-                input_names=[INPUT_NAME],
-                output_names=[OUTPUT_NAME],
-                opset_version=OPSET,
-                dynamo=False,
-                do_constant_folding=True,
-            )
-    finally:
-        for module, impl in previous.items():
-            module.impl = impl
     contract = build_contract(model, height, width, training, accuracy)
-    onnx_model = onnx.load(str(path))
-    set_contract(onnx_model, contract)
-    onnx_model.producer_name = "ascore-train"
-    onnx.checker.check_model(onnx_model)
-    onnx.save(onnx_model, str(path))
+    dummy_b1hw = torch.zeros(1, 1, height, width)
+    export_graph(model, model, (dummy_b1hw,), [INPUT_NAME], [OUTPUT_NAME], path, contract)
     return contract
 
 

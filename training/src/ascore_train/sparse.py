@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,10 +33,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .contract import INPUT_NAME, OUTPUT_NAME, onnx_session, set_contract
+from .contract import INPUT_NAME, OUTPUT_NAME, onnx_session
 from .detector import DetectorConfig, HarrisDetector, normalise_image, select_keypoints
 from .errors import ExportError
-from .model import AttentionEncoder, MultiHeadAttention, Preset
+from .export import check_export_size, export_graph
+from .model import AttentionEncoder, Preset
 
 STRIDE = 8
 OPSET = 17
@@ -216,38 +216,21 @@ def export_sparse_onnx(
     accuracy: dict | None = None,
 ) -> dict:
     """Export the sparse model and its detector at a fixed input size into one file; returns the contract."""
-    if height % STRIDE or width % STRIDE or height <= 0 or width <= 0:
-        raise ExportError(f"input size {width}x{height} must be positive multiples of {STRIDE}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    check_export_size(height, width)
     model = model.cpu().float().eval()
-    previous = {m: m.impl for m in model.modules() if isinstance(m, MultiHeadAttention)}
-    model.set_attention_impl("matmul")
-    graph = SparseExportGraph(model, HarrisDetector(detector)).eval()
-    try:
-        dummy_image = torch.zeros(1, 1, height, width)
-        dummy_descriptors = torch.zeros(detector.max_keypoints, model.preset.feature_dim)
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # the legacy exporter is chosen on purpose
-            torch.onnx.export(
-                graph,
-                (dummy_image, dummy_descriptors),
-                str(path),
-                input_names=[INPUT_NAME, DESCRIPTORS_NAME],
-                output_names=[SCORES_NAME, FEATURES_NAME, OUTPUT_NAME],
-                opset_version=OPSET,
-                dynamo=False,
-                do_constant_folding=True,
-            )
-    finally:
-        for module, impl in previous.items():
-            module.impl = impl
     contract = build_sparse_contract(model, detector, height, width, training, accuracy)
-    onnx_model = onnx.load(str(path))
-    set_contract(onnx_model, contract)
-    onnx_model.producer_name = "ascore-train"
-    onnx.checker.check_model(onnx_model)
-    onnx.save(onnx_model, str(path))
+    graph = SparseExportGraph(model, HarrisDetector(detector)).eval()
+    dummy_image = torch.zeros(1, 1, height, width)
+    dummy_descriptors = torch.zeros(detector.max_keypoints, model.preset.feature_dim)
+    export_graph(
+        model,
+        graph,
+        (dummy_image, dummy_descriptors),
+        [INPUT_NAME, DESCRIPTORS_NAME],
+        [SCORES_NAME, FEATURES_NAME, OUTPUT_NAME],
+        path,
+        contract,
+    )
     return contract
 
 
