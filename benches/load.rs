@@ -238,7 +238,7 @@ fn run_in_process(model_bytes: &[u8], jpegs: &[Vec<u8>], camera: &Camera) -> Out
         model_load_ms,
     };
     for jpeg in jpegs {
-        let image = decode_image(jpeg, pipeline.max_pixels).map_err(|e| format!("decode: {e}"))?;
+        let image = decode_image(jpeg, &pipeline.decode).map_err(|e| format!("decode: {e}"))?;
         let input = preprocess(&image, camera, &model.contract).map_err(|e| format!("preprocess: {e}"))?;
         let started = Instant::now();
         let coords = model.infer(&input.image_b1hw).map_err(|e| format!("inference: {e}"))?;

@@ -194,7 +194,7 @@ fn serve(config_file: Option<PathBuf>, flags: RawConfig) -> Result<(), crate::Er
         .enable_all()
         .build()
         .map_err(|e| crate::Error::Internal(format!("cannot start the async runtime: {e}")))?;
-    runtime.block_on(async move {
+    let served = runtime.block_on(async move {
         let state = tokio::task::spawn_blocking(move || AppState::open(config))
             .await
             .map_err(|e| crate::Error::Internal(e.to_string()))??;
@@ -202,8 +202,15 @@ fn serve(config_file: Option<PathBuf>, flags: RawConfig) -> Result<(), crate::Er
             .await
             .map_err(|e| crate::Error::io(listen.to_string(), e))?;
         crate::api::serve(state, listener, shutdown_signal()).await
-    })
+    });
+    // A pipeline still running on a blocking thread (its request was cut off by the drain's deadline) must not
+    // hold the exit: dropping the runtime would wait for it.
+    runtime.shutdown_timeout(RUNTIME_SHUTDOWN);
+    served
 }
+
+/// How long the runtime waits for blocking work at exit, after the HTTP drain has ended.
+const RUNTIME_SHUTDOWN: Duration = Duration::from_millis(500);
 
 /// Resolves on SIGINT or SIGTERM.
 async fn shutdown_signal() {

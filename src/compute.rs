@@ -33,8 +33,8 @@ impl ComputePool {
         }
     }
 
-    /// Takes a place (a worker or a queue slot), or refuses at once when all are taken. Callers admit before
-    /// reading a request body, so that bodies in memory are bounded by workers + queue.
+    /// Takes a place (a worker or a queue slot), or refuses at once when all are taken. The HTTP handlers admit
+    /// after the request body has arrived, so that a slow client holds no place.
     pub fn admit(&self) -> Result<Admission, Error> {
         let place = self
             .admission
@@ -42,6 +42,11 @@ impl ComputePool {
             .try_acquire_owned()
             .map_err(|_| Error::Overloaded { retry_after_s: self.retry_after_s })?;
         Ok(Admission { place, workers: self.workers.clone(), metrics: self.metrics.clone() })
+    }
+
+    /// Whether every place (workers and queue) is taken: an [`admit`](Self::admit) now would be refused.
+    pub fn is_full(&self) -> bool {
+        self.admission.available_permits() == 0
     }
 
     /// Admits and runs `job` (see [`Admission::run`]).

@@ -9,6 +9,7 @@ use std::time::Duration;
 use serde::Deserialize;
 
 use crate::Error;
+use crate::decode::DecodeLimits;
 use crate::geometry::AbsolutePoseOptions;
 use crate::localize::{ConfidenceModel, PipelineConfig};
 use crate::model::{BackendKind, BackendOptions, Device};
@@ -62,6 +63,33 @@ pub struct RawConfig {
     pub min_inliers: Option<usize>,
     /// Confidence calibration (default [`DEFAULT_CONFIDENCE`]).
     pub confidence: Option<ConfidenceModel>,
+    /// Poses with a lower confidence are answered `localized: false`, reason `low_confidence` (default
+    /// [`DEFAULT_MIN_CONFIDENCE`]; 0 keeps every pose RANSAC finds).
+    pub min_confidence: Option<f64>,
+    /// The same for sparse scenes (default 0: off, no confidence is fitted on a sparse scene yet).
+    pub sparse_min_confidence: Option<f64>,
+    /// Largest ratio of an image's longer side to its shorter one (default 4).
+    pub max_image_aspect_ratio: Option<f64>,
+    /// Bearer token for `/metrics` (default: none, and `/metrics` then needs the query token when one is set).
+    pub metrics_token: Option<String>,
+    /// Time for a client to send a request's headers, in milliseconds (default 10 000).
+    pub header_timeout_ms: Option<u64>,
+    /// Time for a client to send a localize body, in milliseconds (default 10 000).
+    pub body_timeout_ms: Option<u64>,
+    /// Time for a client to send a scene upload, in milliseconds (default 300 000).
+    pub upload_timeout_ms: Option<u64>,
+    /// Time in-flight requests get to finish after SIGTERM before connections are closed (default 10 000 ms).
+    pub drain_timeout_ms: Option<u64>,
+    /// Open connections (default 1024); beyond, new connections are closed at once.
+    pub max_connections: Option<usize>,
+    /// Open connections per client IP address (default 64; 0: no bound).
+    pub max_connections_per_client: Option<usize>,
+    /// Requests in flight per client IP address (default 16; 0: no bound); beyond, 429.
+    pub max_requests_per_client: Option<usize>,
+    /// Localize bodies being received at once (default 32); beyond, 503.
+    pub max_body_reads: Option<usize>,
+    /// Scene uploads being received or built at once (default 1); beyond, 503.
+    pub max_concurrent_uploads: Option<usize>,
 }
 
 impl RawConfig {
@@ -105,6 +133,19 @@ impl RawConfig {
             ransac_time_budget_ms: parsed(&get, "ASCORE_RANSAC_TIME_BUDGET_MS")?,
             min_inliers: parsed(&get, "ASCORE_MIN_INLIERS")?,
             confidence: None,
+            min_confidence: parsed(&get, "ASCORE_MIN_CONFIDENCE")?,
+            sparse_min_confidence: parsed(&get, "ASCORE_SPARSE_MIN_CONFIDENCE")?,
+            max_image_aspect_ratio: parsed(&get, "ASCORE_MAX_IMAGE_ASPECT_RATIO")?,
+            metrics_token: get("ASCORE_METRICS_TOKEN"),
+            header_timeout_ms: parsed(&get, "ASCORE_HEADER_TIMEOUT_MS")?,
+            body_timeout_ms: parsed(&get, "ASCORE_BODY_TIMEOUT_MS")?,
+            upload_timeout_ms: parsed(&get, "ASCORE_UPLOAD_TIMEOUT_MS")?,
+            drain_timeout_ms: parsed(&get, "ASCORE_DRAIN_TIMEOUT_MS")?,
+            max_connections: parsed(&get, "ASCORE_MAX_CONNECTIONS")?,
+            max_connections_per_client: parsed(&get, "ASCORE_MAX_CONNECTIONS_PER_CLIENT")?,
+            max_requests_per_client: parsed(&get, "ASCORE_MAX_REQUESTS_PER_CLIENT")?,
+            max_body_reads: parsed(&get, "ASCORE_MAX_BODY_READS")?,
+            max_concurrent_uploads: parsed(&get, "ASCORE_MAX_CONCURRENT_UPLOADS")?,
         })
     }
 
@@ -131,6 +172,19 @@ impl RawConfig {
             ransac_time_budget_ms: over.ransac_time_budget_ms.or(self.ransac_time_budget_ms),
             min_inliers: over.min_inliers.or(self.min_inliers),
             confidence: over.confidence.or(self.confidence),
+            min_confidence: over.min_confidence.or(self.min_confidence),
+            sparse_min_confidence: over.sparse_min_confidence.or(self.sparse_min_confidence),
+            max_image_aspect_ratio: over.max_image_aspect_ratio.or(self.max_image_aspect_ratio),
+            metrics_token: over.metrics_token.or(self.metrics_token),
+            header_timeout_ms: over.header_timeout_ms.or(self.header_timeout_ms),
+            body_timeout_ms: over.body_timeout_ms.or(self.body_timeout_ms),
+            upload_timeout_ms: over.upload_timeout_ms.or(self.upload_timeout_ms),
+            drain_timeout_ms: over.drain_timeout_ms.or(self.drain_timeout_ms),
+            max_connections: over.max_connections.or(self.max_connections),
+            max_connections_per_client: over.max_connections_per_client.or(self.max_connections_per_client),
+            max_requests_per_client: over.max_requests_per_client.or(self.max_requests_per_client),
+            max_body_reads: over.max_body_reads.or(self.max_body_reads),
+            max_concurrent_uploads: over.max_concurrent_uploads.or(self.max_concurrent_uploads),
         }
     }
 }
@@ -162,12 +216,66 @@ pub struct ServeConfig {
     pub retry_after_s: u64,
     /// The localization pipeline's settings.
     pub pipeline: PipelineConfig,
+    /// Bearer token of `/metrics`; `None` applies the query token's rule.
+    pub metrics_token: Option<String>,
+    /// Connection and body bounds against slow or greedy clients.
+    pub transport: TransportLimits,
 }
+
+/// Bounds that keep slow, stalled or greedy clients from holding the server (issue 18). Defaults in
+/// [`TransportLimits::default`]; a per-client bound of `None` is no bound (behind a proxy every request has the
+/// proxy's address).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TransportLimits {
+    /// Time to receive a request's headers, also of the next request on a kept-alive connection (10 s).
+    pub header_timeout: Duration,
+    /// Time to receive a localize body, from the handler's start (10 s).
+    pub body_timeout: Duration,
+    /// Time to receive a scene upload (300 s: 512 MiB at 1.7 MB/s).
+    pub upload_timeout: Duration,
+    /// After SIGTERM, time for requests in flight before the remaining connections are closed (10 s).
+    pub drain_timeout: Duration,
+    /// Open connections (1024).
+    pub max_connections: usize,
+    /// Open connections per client IP address (64).
+    pub max_connections_per_client: Option<usize>,
+    /// Requests in flight per client IP address (16).
+    pub max_requests_per_client: Option<usize>,
+    /// Localize bodies being received at once (32; with the 32 MiB body limit, at most 1 GiB buffered).
+    pub max_body_reads: usize,
+    /// Scene uploads received or built at once (1).
+    pub max_concurrent_uploads: usize,
+}
+
+impl Default for TransportLimits {
+    fn default() -> Self {
+        Self {
+            header_timeout: Duration::from_secs(10),
+            body_timeout: Duration::from_secs(10),
+            upload_timeout: Duration::from_secs(300),
+            drain_timeout: Duration::from_secs(10),
+            max_connections: 1024,
+            max_connections_per_client: Some(64),
+            max_requests_per_client: Some(16),
+            max_body_reads: 32,
+            max_concurrent_uploads: 1,
+        }
+    }
+}
+
+/// Dense scenes' poses below this confidence are not answered as localized. On the bundled demo, blank, noise
+/// and 1x1 images got poses of confidence 0.020-0.028 and the 12 frames of another scene (7-Scenes Stairs) at
+/// most 0.032; 6 of its 200 held-out RedKitchen frames are below 0.04, none of them within 10 cm / 5 deg
+/// (RELIABILITY.md).
+pub const DEFAULT_MIN_CONFIDENCE: f64 = 0.04;
 
 fn token(value: Option<String>, name: &str) -> Result<Option<String>, Error> {
     match value {
         None => Ok(None),
-        Some(t) if t.is_empty() => Ok(None),
+        // An empty variable is a mistake (an unset secret in a deployment), not a request for open access.
+        Some(t) if t.is_empty() => {
+            Err(Error::Config(format!("{name} is set but empty; unset it or give a token")))
+        }
         Some(t) if t.len() < 16 || t.chars().any(|c| c.is_whitespace() || c.is_control()) => {
             Err(Error::Config(format!(
                 "{name} must be at least 16 characters without spaces or control characters"
@@ -175,6 +283,10 @@ fn token(value: Option<String>, name: &str) -> Result<Option<String>, Error> {
         }
         Some(t) => Ok(Some(t)),
     }
+}
+
+fn millis(value: Option<u64>, default: Duration, name: &str) -> Result<Duration, Error> {
+    value.map_or(Ok(default), |ms| positive(ms, name).map(Duration::from_millis))
 }
 
 fn positive<T: PartialOrd + Default + std::fmt::Display>(value: T, name: &str) -> Result<T, Error> {
@@ -211,6 +323,22 @@ impl ServeConfig {
         solver.min_inliers = positive(raw.min_inliers.unwrap_or(10), "min_inliers")?;
         solver.validate().map_err(|e| Error::Config(e.to_string()))?;
         let confidence = raw.confidence.unwrap_or(DEFAULT_CONFIDENCE);
+        let min_confidence = raw.min_confidence.unwrap_or(DEFAULT_MIN_CONFIDENCE);
+        let sparse_min_confidence = raw.sparse_min_confidence.unwrap_or(0.0);
+        for (name, value) in
+            [("min_confidence", min_confidence), ("sparse_min_confidence", sparse_min_confidence)]
+        {
+            if !(0.0..1.0).contains(&value) {
+                return Err(Error::Config(format!("{name} must be in [0, 1), got {value}")));
+            }
+        }
+        let max_aspect_ratio = raw.max_image_aspect_ratio.unwrap_or(DecodeLimits::default().max_aspect_ratio);
+        if !(max_aspect_ratio.is_finite() && max_aspect_ratio >= 1.0) {
+            return Err(Error::Config(format!(
+                "max_image_aspect_ratio must be at least 1, got {max_aspect_ratio}"
+            )));
+        }
+        let defaults = TransportLimits::default();
         let workers = positive(raw.workers.unwrap_or(cores), "workers")?;
         if ![confidence.intercept, confidence.per_log_inlier, confidence.per_inlier_ratio]
             .iter()
@@ -258,10 +386,40 @@ impl ServeConfig {
             )?),
             retry_after_s: raw.retry_after_s.unwrap_or(1),
             pipeline: PipelineConfig {
-                max_pixels: positive(raw.max_image_pixels.unwrap_or(40_000_000), "max_image_pixels")?,
+                decode: DecodeLimits {
+                    max_pixels: positive(raw.max_image_pixels.unwrap_or(40_000_000), "max_image_pixels")?,
+                    max_aspect_ratio,
+                },
                 solver,
                 confidence,
+                min_confidence,
+                sparse_min_confidence,
                 sparse_threshold_px_at_640: sparse_threshold_px,
+            },
+            metrics_token: token(raw.metrics_token, "metrics_token (ASCORE_METRICS_TOKEN)")?,
+            transport: TransportLimits {
+                header_timeout: millis(raw.header_timeout_ms, defaults.header_timeout, "header_timeout_ms")?,
+                body_timeout: millis(raw.body_timeout_ms, defaults.body_timeout, "body_timeout_ms")?,
+                upload_timeout: millis(raw.upload_timeout_ms, defaults.upload_timeout, "upload_timeout_ms")?,
+                drain_timeout: millis(raw.drain_timeout_ms, defaults.drain_timeout, "drain_timeout_ms")?,
+                max_connections: positive(
+                    raw.max_connections.unwrap_or(defaults.max_connections),
+                    "max_connections",
+                )?,
+                max_connections_per_client: raw
+                    .max_connections_per_client
+                    .map_or(defaults.max_connections_per_client, |n| (n > 0).then_some(n)),
+                max_requests_per_client: raw
+                    .max_requests_per_client
+                    .map_or(defaults.max_requests_per_client, |n| (n > 0).then_some(n)),
+                max_body_reads: positive(
+                    raw.max_body_reads.unwrap_or(defaults.max_body_reads),
+                    "max_body_reads",
+                )?,
+                max_concurrent_uploads: positive(
+                    raw.max_concurrent_uploads.unwrap_or(defaults.max_concurrent_uploads),
+                    "max_concurrent_uploads",
+                )?,
             },
         })
     }
@@ -311,6 +469,9 @@ mod tests {
             RawConfig { ransac_threshold_px: Some(f64::NAN), ..RawConfig::default() },
             RawConfig { inference_backend: Some("onnx".into()), ..RawConfig::default() },
             RawConfig { inference_device: Some("gpu".into()), ..RawConfig::default() },
+            RawConfig { min_confidence: Some(1.0), ..RawConfig::default() },
+            RawConfig { max_image_aspect_ratio: Some(0.5), ..RawConfig::default() },
+            RawConfig { body_timeout_ms: Some(0), ..RawConfig::default() },
         ];
         for raw in bad {
             assert_eq!(ServeConfig::from_raw(raw).expect_err("invalid").code(), "invalid_config");
@@ -319,5 +480,31 @@ mod tests {
             RawConfig::from_env(|k| (k == "ASCORE_WORKERS").then(|| "many".to_owned())).expect_err("bad");
         assert!(error.to_string().contains("ASCORE_WORKERS"), "{error}");
         assert!(toml::from_str::<RawConfig>("listne = \"x\"").is_err(), "unknown keys are refused");
+    }
+
+    /// Regression (issue 18): `ASCORE_QUERY_TOKEN=` (set but empty) silently left queries open.
+    #[test]
+    fn an_empty_token_is_refused_not_read_as_no_token() {
+        for key in ["ASCORE_QUERY_TOKEN", "ASCORE_ADMIN_TOKEN", "ASCORE_METRICS_TOKEN"] {
+            let raw = RawConfig::from_env(|k| (k == key).then(String::new)).expect("env");
+            let error = ServeConfig::from_raw(raw).expect_err("empty token");
+            assert!(error.to_string().contains("empty"), "{key}: {error}");
+        }
+    }
+
+    #[test]
+    fn transport_limits_default_and_zero_lifts_a_per_client_bound() {
+        let config = ServeConfig::from_raw(RawConfig::default()).expect("valid");
+        assert_eq!(config.transport, TransportLimits::default());
+        let raw = RawConfig {
+            max_requests_per_client: Some(0),
+            max_connections_per_client: Some(3),
+            drain_timeout_ms: Some(250),
+            ..RawConfig::default()
+        };
+        let config = ServeConfig::from_raw(raw).expect("valid");
+        assert_eq!(config.transport.max_requests_per_client, None);
+        assert_eq!(config.transport.max_connections_per_client, Some(3));
+        assert_eq!(config.transport.drain_timeout, Duration::from_millis(250));
     }
 }

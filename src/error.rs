@@ -36,6 +36,24 @@ pub enum Error {
     /// A request is malformed: a missing or unparsable field, an unknown option.
     #[error("{0}")]
     InvalidRequest(String),
+    /// The route exists but not for this method.
+    #[error("method {0} is not allowed on this route; see /openapi.json")]
+    MethodNotAllowed(String),
+    /// The request's media type is not one the route reads.
+    #[error("unsupported media type: {0}")]
+    UnsupportedMediaType(String),
+    /// The client did not send the request body within the configured time.
+    #[error("the request body did not arrive within {timeout_ms} ms")]
+    BodyTimeout {
+        /// The configured limit in milliseconds.
+        timeout_ms: u64,
+    },
+    /// This client address has as many requests in flight as the server allows one client.
+    #[error("too many requests in flight from this client; retry after {retry_after_s} s")]
+    TooManyRequests {
+        /// Suggested wait before retrying, in seconds.
+        retry_after_s: u64,
+    },
     /// No route matches the request path.
     #[error("no route for {0}; see /openapi.json")]
     RouteNotFound(String),
@@ -62,6 +80,16 @@ pub enum Error {
         height: u32,
         /// The configured limit.
         max_pixels: u64,
+    },
+    /// The image's shape is outside what the pipeline serves (too elongated to resize within bounded memory).
+    #[error("image is {width}x{height}: the longer side may be at most {max_aspect_ratio} times the shorter")]
+    ImageShape {
+        /// Width in pixels.
+        width: u32,
+        /// Height in pixels.
+        height: u32,
+        /// The configured limit.
+        max_aspect_ratio: f64,
     },
     /// A request body is larger than the route allows.
     #[error("request body is larger than the limit of {limit_bytes} bytes")]
@@ -116,10 +144,15 @@ impl Error {
             Error::Config(_) => "invalid_config",
             Error::InvalidRequest(_) => "invalid_request",
             Error::RouteNotFound(_) => "route_not_found",
+            Error::MethodNotAllowed(_) => "method_not_allowed",
+            Error::UnsupportedMediaType(_) => "unsupported_media_type",
+            Error::BodyTimeout { .. } => "body_timeout",
+            Error::TooManyRequests { .. } => "too_many_requests",
             Error::InvalidSceneId { .. } => "invalid_scene_id",
             Error::SceneNotFound(_) => "scene_not_found",
             Error::InvalidImage(_) => "invalid_image",
             Error::ImageTooLarge { .. } => "image_too_large",
+            Error::ImageShape { .. } => "unsupported_image_shape",
             Error::BodyTooLarge { .. } => "body_too_large",
             Error::InvalidModel(_) => "invalid_model",
             Error::InvalidContract(_) => "invalid_contract",

@@ -12,7 +12,7 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::Error;
-use crate::decode::decode_image;
+use crate::decode::{DecodeLimits, decode_image};
 use crate::geometry::estimate_absolute_pose;
 use crate::geometry::{
     AbsolutePoseOptions, Camera, CameraFromWorld, PoseOutcome, StopReason, WorldFromCamera,
@@ -112,13 +112,21 @@ impl ConfidenceModel {
 /// Pipeline settings shared by all queries of a server or a CLI run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PipelineConfig {
-    /// Largest decoded image, in pixels.
-    pub max_pixels: u64,
+    /// Bounds on the uploaded image, checked from its header.
+    pub decode: DecodeLimits,
     /// PnP-RANSAC options; the threshold is in pixels of the model's input image (as the trainer's
     /// `evaluate`, whose 10 px is the DSAC*/ACE convention at the network's input resolution).
     pub solver: AbsolutePoseOptions,
     /// Confidence calibration.
     pub confidence: ConfidenceModel,
+    /// A pose whose confidence is below this is answered `localized: false` with reason `low_confidence`:
+    /// RANSAC finds some consensus in any image (a black frame gets dozens of inliers from a network that
+    /// answers one region for every cell), and a pose the server itself rates as unlikely is not one a client
+    /// should act on (issue 18). Dense scenes only: the confidence is fitted on the dense demo, and sparse
+    /// scenes, with a tenth of the correspondences, would all fall below it (`sparse_min_confidence`).
+    pub min_confidence: f64,
+    /// The same rule for sparse scenes; 0 (off) until a confidence is fitted on a sparse scene.
+    pub sparse_min_confidence: f64,
     /// PnP-RANSAC threshold for sparse scenes, in pixels of a 640 px wide image (A-SCoRe's sparse setting is
     /// 12 px at 640x480), scaled to the model input's width; dense scenes use `solver`'s threshold.
     pub sparse_threshold_px_at_640: f64,
@@ -132,6 +140,12 @@ impl PipelineConfig {
         }
         let threshold_px = self.sparse_threshold_px_at_640 * contract.input.width as f64 / 640.0;
         self.solver.clone().with_threshold(threshold_px)
+    }
+
+    /// The confidence below which a scene's poses are refused: `min_confidence` for dense scenes,
+    /// `sparse_min_confidence` for sparse ones.
+    pub fn min_confidence_for(&self, contract: &crate::model::Contract) -> f64 {
+        if contract.sparse.is_none() { self.min_confidence } else { self.sparse_min_confidence }
     }
 }
 
@@ -147,7 +161,8 @@ pub struct PoseJson {
 /// Why a valid query was not localized.
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct NotLocalizedReason {
-    /// Stable code: `no_valid_coordinates`, `too_few_correspondences`, `no_hypothesis` or `too_few_inliers`.
+    /// Stable code: `no_valid_coordinates`, `too_few_correspondences`, `no_hypothesis`, `too_few_inliers` or
+    /// `low_confidence`.
     pub code: String,
     /// Human-readable detail.
     pub message: String,
@@ -211,8 +226,8 @@ pub struct Localization {
     pub inlier_ratio: f64,
     /// RMS reprojection error of the inliers, in pixels of the uploaded image; null when not localized.
     pub reprojection_rmse_px: Option<f64>,
-    /// Probability in [0, 1] that the pose is within 10 cm and 5 deg of the truth (calibrated; 0 when not
-    /// localized).
+    /// Probability in [0, 1] that the pose is within 10 cm and 5 deg of the truth (calibrated). When not
+    /// localized: the refused pose's confidence for `low_confidence`, else 0.
     pub confidence: f64,
     /// Stage timings in milliseconds.
     pub timings_ms: StageTimings,
@@ -254,7 +269,7 @@ pub fn localize(
     config: &PipelineConfig,
 ) -> Result<Localization, Error> {
     let started = Instant::now();
-    let image = decode_image(image_bytes, config.max_pixels)?;
+    let image = decode_image(image_bytes, &config.decode)?;
     let decoded = Instant::now();
     let input = preprocess(&image, camera, &model.contract)?;
     let preprocessed = Instant::now();
@@ -299,6 +314,22 @@ pub fn localize(
     };
     match outcome {
         PoseOutcome::Found(estimate) => {
+            let confidence = config.confidence.confidence(estimate.num_inliers, estimate.inlier_ratio);
+            answer.inliers = estimate.num_inliers;
+            answer.inlier_ratio = estimate.inlier_ratio;
+            answer.confidence = confidence;
+            let min_confidence = config.min_confidence_for(&model.contract);
+            if confidence < min_confidence {
+                answer.reason = Some(NotLocalizedReason {
+                    code: "low_confidence".to_owned(),
+                    message: format!(
+                        "the best pose ({} inliers, ratio {:.3}) has confidence {confidence:.3}, below the \
+                         server's minimum of {min_confidence}",
+                        estimate.num_inliers, estimate.inlier_ratio
+                    ),
+                });
+                return Ok(answer);
+            }
             let camera_from_world = with_axes(&estimate.camera_from_world, options.axes);
             let world_from_camera: WorldFromCamera = camera_from_world.inverse();
             if options.directions.camera_from_world {
@@ -312,10 +343,7 @@ pub fn localize(
                 (input.camera.fx() / camera.fx() * input.camera.fy() / camera.fy()).sqrt();
             answer.localized = true;
             answer.camera_center = Some(world_from_camera.translation().into());
-            answer.inliers = estimate.num_inliers;
-            answer.inlier_ratio = estimate.inlier_ratio;
             answer.reprojection_rmse_px = Some(estimate.reprojection_rmse_px / input_per_upload_px);
-            answer.confidence = config.confidence.confidence(estimate.num_inliers, estimate.inlier_ratio);
         }
         PoseOutcome::NotFound { reason, .. } => {
             // No finite coordinate at all is the network's failure, not the solver's: its own code.

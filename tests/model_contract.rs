@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use ascore::decode::decode_image;
+use ascore::decode::{DecodeLimits, decode_image};
 use ascore::geometry::Camera;
 use ascore::model::{BackendOptions, SceneModel, preprocess};
 use sha2::Digest;
@@ -62,7 +62,7 @@ fn server_preprocessing_reproduces_the_trainers_input() {
     let (_, model) = demo();
     let jpeg = std::fs::read(repo().join("../shared/data/7scenes-redkitchen/frames/frame-000460.color.jpg"))
         .expect("frame");
-    let image = decode_image(&jpeg, 1 << 24).expect("decodes");
+    let image = decode_image(&jpeg, &DecodeLimits::default()).expect("decodes");
     let camera = Camera::pinhole(525.0, 525.0, 320.0, 240.0).expect("camera");
     let input = preprocess(&image, &camera, &model.contract).expect("preprocess");
     let trainer = trainer_input();

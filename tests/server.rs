@@ -4,8 +4,7 @@
 
 use std::io::Read;
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
@@ -17,17 +16,11 @@ use prost::Message;
 use reqwest::blocking::{Client, multipart};
 use serde_json::Value;
 
-const ADMIN_TOKEN: &str = "test-admin-token-0123456789";
+mod support;
+
+use support::{ADMIN_TOKEN, ServerProcess, demo_model, manifest_dir};
+
 const DEMO_SCENE: &str = "redkitchen";
-
-fn manifest_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn demo_model() -> Vec<u8> {
-    std::fs::read(manifest_dir().join("models/redkitchen.onnx"))
-        .expect("the bundled demo scene models/redkitchen.onnx")
-}
 
 fn frames_dir() -> PathBuf {
     manifest_dir().join("../shared/data/7scenes-redkitchen/frames")
@@ -48,6 +41,7 @@ fn held_out_frames(step: usize) -> Vec<usize> {
 /// A server in this process on 127.0.0.1:0, stopped (gracefully) on drop.
 struct Server {
     address: SocketAddr,
+    state: AppState,
     _dir: Option<tempfile::TempDir>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -69,8 +63,12 @@ impl Server {
             workers: Some(2),
             ..RawConfig::default()
         };
-        let config = ServeConfig::from_raw(defaults.overridden_by(raw)).expect("valid config");
+        Self::start_config(ServeConfig::from_raw(defaults.overridden_by(raw)).expect("valid config"))
+    }
+
+    fn start_config(config: ServeConfig) -> Self {
         let state = AppState::open(config).expect("state");
+        let kept = state.clone();
         let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
         listener.set_nonblocking(true).expect("nonblocking");
         let address = listener.local_addr().expect("address");
@@ -86,7 +84,7 @@ impl Server {
                 .expect("serve");
             });
         });
-        Self { address, _dir: None, stop: Some(stop), thread: Some(thread) }
+        Self { address, state: kept, _dir: None, stop: Some(stop), thread: Some(thread) }
     }
 
     fn url(&self, path: &str) -> String {
@@ -575,11 +573,14 @@ fn bad_input_gets_a_problem_with_a_code_and_changes_nothing() {
 #[test]
 fn without_an_admin_token_management_is_refused() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let server = Server::start_in(RawConfig {
+    let config = ServeConfig::from_raw(RawConfig {
         scenes: Some(dir.path().to_path_buf()),
-        admin_token: Some(String::new()),
+        listen: Some("127.0.0.1:0".into()),
         ..RawConfig::default()
-    });
+    })
+    .expect("valid config");
+    assert_eq!(config.admin_token, None);
+    let server = Server::start_config(config);
     let response = http_client()
         .put(server.url("/v1/scenes/x"))
         .bearer_auth(ADMIN_TOKEN)
@@ -642,8 +643,8 @@ fn replacing_a_scene_while_queries_run_fails_no_query_and_later_queries_use_the_
     }
 }
 
-/// Admission happens before the body is read: with one worker and no queue, a request still uploading holds
-/// the only place, and the next one is refused at once with 503 and Retry-After.
+/// Overload: with one worker and no queue, and the only place taken, a query is refused at once with 503 and
+/// Retry-After, before its body is read; once the place is free, queries are served again.
 #[test]
 fn overload_is_answered_with_503_and_retry_after() {
     let server = Server::start(RawConfig {
@@ -652,6 +653,24 @@ fn overload_is_answered_with_503_and_retry_after() {
         retry_after_s: Some(3),
         ..RawConfig::default()
     });
+    let client = http_client();
+    assert_eq!(register(&client, &server, DEMO_SCENE, demo_model()).status().as_u16(), 201);
+    let url = server.url(&format!("/v1/scenes/{DEMO_SCENE}/localize"));
+    let held = server.state.compute.admit().expect("the only place");
+    let (jpeg, _) = frame(60);
+    let response = client.post(&url).multipart(kinect_form(jpeg.clone())).send().expect("POST");
+    assert_eq!(response.headers().get("retry-after").and_then(|v| v.to_str().ok()), Some("3"));
+    let (status, body) = problem(response);
+    assert_eq!((status, body["code"].as_str()), (503, Some("overloaded")));
+    drop(held);
+    assert_eq!(localize(&client, &server, DEMO_SCENE, jpeg).status().as_u16(), 200, "serving again");
+}
+
+/// Regression (issue 18): a query took its place before its body was read, so one client trickling a body
+/// held the only worker and every other query got 503. The body now arrives first.
+#[test]
+fn a_body_still_arriving_holds_no_worker() {
+    let server = Server::start(RawConfig { workers: Some(1), queue_depth: Some(0), ..RawConfig::default() });
     let client = http_client();
     assert_eq!(register(&client, &server, DEMO_SCENE, demo_model()).status().as_u16(), 201);
     let url = server.url(&format!("/v1/scenes/{DEMO_SCENE}/localize"));
@@ -680,15 +699,79 @@ fn overload_is_answered_with_503_and_retry_after() {
     });
     std::thread::sleep(Duration::from_millis(500));
     let (jpeg, _) = frame(60);
-    // A small body, so that it is sent before the early answer arrives.
-    let response =
-        client.post(&url).header("content-type", "application/json").body("{}").send().expect("POST");
-    assert_eq!(response.headers().get("retry-after").and_then(|v| v.to_str().ok()), Some("3"));
-    let (status, body) = problem(response);
-    assert_eq!((status, body["code"].as_str()), (503, Some("overloaded")));
+    let started = Instant::now();
+    assert_eq!(localize(&client, &server, DEMO_SCENE, jpeg).status().as_u16(), 200, "served beside it");
+    assert!(started.elapsed() < Duration::from_secs(1), "before the slow body had arrived");
     let (status, _) = problem(slow.join().expect("slow request"));
     assert_eq!(status, 400, "the trickled body is not JSON");
-    assert_eq!(localize(&client, &server, DEMO_SCENE, jpeg).status().as_u16(), 200, "serving again");
+}
+
+/// Auth details (issue 18): the `Bearer` scheme is case-insensitive (RFC 9110), `/metrics` follows the query
+/// token unless a metrics token is set, and only one upload is received at a time.
+#[test]
+fn bearer_scheme_is_case_insensitive_and_metrics_follow_the_query_token() {
+    const QUERY: &str = "query-token-0123456789";
+    const METRICS: &str = "metrics-token-0123456789";
+    let server = Server::start(RawConfig { query_token: Some(QUERY.into()), ..RawConfig::default() });
+    let client = http_client();
+    let get = |path: &str, authorization: Option<&str>| {
+        let mut request = client.get(server.url(path));
+        if let Some(value) = authorization {
+            request = request.header("authorization", value);
+        }
+        request.send().expect("GET").status().as_u16()
+    };
+    assert_eq!(get("/v1/scenes", None), 401);
+    for scheme in ["Bearer", "bearer", "BEARER"] {
+        assert_eq!(get("/v1/scenes", Some(&format!("{scheme} {QUERY}"))), 200, "{scheme}");
+    }
+    assert_eq!(get("/v1/scenes", Some(&format!("Bearer {}", QUERY.to_uppercase()))), 401, "tokens are exact");
+    assert_eq!(get("/metrics", None), 401, "scene ids in the labels are as protected as the scene list");
+    assert_eq!(get("/metrics", Some(&format!("Bearer {QUERY}"))), 200);
+    let server = Server::start(RawConfig {
+        query_token: Some(QUERY.into()),
+        metrics_token: Some(METRICS.into()),
+        ..RawConfig::default()
+    });
+    let status = |token: &str| {
+        client.get(server.url("/metrics")).bearer_auth(token).send().expect("GET").status().as_u16()
+    };
+    assert_eq!(
+        (status(METRICS), status(QUERY)),
+        (200, 401),
+        "a metrics token replaces the query token there"
+    );
+}
+
+/// Uploads are buffered whole, so they are bounded (`max_concurrent_uploads`, default 1): a second upload
+/// while one is still arriving is refused with 503, and accepted once the first is done.
+#[test]
+fn concurrent_uploads_are_bounded() {
+    let server = Server::start(RawConfig::default());
+    let url = server.url("/v1/scenes/first");
+    let model = demo_model();
+    let first = std::thread::spawn(move || {
+        struct Slow(Vec<u8>, usize);
+        impl Read for Slow {
+            fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+                if self.1 == 0 {
+                    std::thread::sleep(Duration::from_millis(800));
+                }
+                let n = buf.len().min(self.0.len() - self.1);
+                buf[..n].copy_from_slice(&self.0[self.1..self.1 + n]);
+                self.1 += n;
+                Ok(n)
+            }
+        }
+        let body = reqwest::blocking::Body::new(Slow(model, 0));
+        http_client().put(url).bearer_auth(ADMIN_TOKEN).body(body).send().expect("PUT").status().as_u16()
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    let client = http_client();
+    let (status, body) = problem(register(&client, &server, "second", demo_model()));
+    assert_eq!((status, body["code"].as_str()), (503, Some("overloaded")));
+    assert_eq!(first.join().expect("first upload"), 201);
+    assert_eq!(register(&client, &server, "second", demo_model()).status().as_u16(), 201);
 }
 
 #[test]
@@ -744,54 +827,6 @@ fn scenes_persist_across_a_restart() {
     assert_eq!(details["sha256"], sha);
 }
 
-/// The `ascore` binary as a child process, its address read from its log.
-struct ChildServer {
-    child: Child,
-    address: SocketAddr,
-}
-
-impl ChildServer {
-    fn start(scenes: &Path) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_ascore"))
-            .args(["serve", "--listen", "127.0.0.1:0", "--scenes"])
-            .arg(scenes)
-            .env("ASCORE_ADMIN_TOKEN", ADMIN_TOKEN)
-            .env("ASCORE_LOG", "info")
-            .env("NO_COLOR", "1")
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn ascore serve");
-        let mut stderr = child.stderr.take().expect("stderr");
-        let (sender, receiver) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let mut log = String::new();
-            let mut byte = [0u8; 1];
-            while stderr.read(&mut byte).map(|n| n == 1).unwrap_or(false) {
-                log.push(byte[0] as char);
-                if log.ends_with('\n') {
-                    if let Some(rest) = log.split("address=").nth(1) {
-                        let address: String = rest.chars().take_while(|c| !c.is_whitespace()).collect();
-                        let _ = sender.send(address);
-                    }
-                    log.clear();
-                }
-            }
-        });
-        let address = receiver.recv_timeout(Duration::from_secs(60)).expect("server printed its address");
-        let address = address.trim_end_matches(|c: char| !c.is_ascii_digit()).parse().expect("address");
-        Self { child, address }
-    }
-
-    fn url(&self, path: &str) -> String {
-        format!("http://{}{path}", self.address)
-    }
-
-    fn kill(mut self) {
-        self.child.kill().expect("SIGKILL");
-        self.child.wait().expect("reaped");
-    }
-}
-
 #[test]
 fn sigkill_during_an_upload_leaves_the_old_or_the_new_scene_never_a_partial_one() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -803,7 +838,7 @@ fn sigkill_during_an_upload_leaves_the_old_or_the_new_scene_never_a_partial_one(
     };
     let (old_sha, new_sha) = (sha(&old), sha(&new));
     {
-        let server = ChildServer::start(dir.path());
+        let server = ServerProcess::start(dir.path(), &[]);
         let response = http_client()
             .put(server.url("/v1/scenes/kitchen"))
             .bearer_auth(ADMIN_TOKEN)
@@ -816,7 +851,7 @@ fn sigkill_during_an_upload_leaves_the_old_or_the_new_scene_never_a_partial_one(
     let mut seen = Vec::new();
     // Kill while the body is still arriving, while the model builds, and around the write.
     for delay_ms in [50, 400, 700, 900, 1100, 1500] {
-        let server = ChildServer::start(dir.path());
+        let server = ServerProcess::start(dir.path(), &[]);
         let url = server.url("/v1/scenes/kitchen");
         let body = new.clone();
         let upload = std::thread::spawn(move || {
@@ -844,7 +879,7 @@ fn sigkill_during_an_upload_leaves_the_old_or_the_new_scene_never_a_partial_one(
         server.kill();
         let _ = upload.join();
 
-        let server = ChildServer::start(dir.path());
+        let server = ServerProcess::start(dir.path(), &[]);
         let details: Value =
             http_client().get(server.url("/v1/scenes/kitchen")).send().expect("GET").json().expect("JSON");
         let got = details["sha256"].as_str().expect("the scene is there after the restart").to_owned();

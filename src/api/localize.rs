@@ -207,8 +207,10 @@ async fn read_query(state: &AppState, headers: &HeaderMap, request: Request) -> 
         (status = 400, description = "Invalid request, image or intrinsics", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong query token", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
         (status = 404, description = "Unknown scene", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
+        (status = 408, description = "The body did not arrive within body_timeout_ms", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
         (status = 422, description = "Image over the pixel limit", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
+        (status = 429, description = "Too many requests in flight from this client address; see Retry-After", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
         (status = 503, description = "Overloaded or timed out; see Retry-After", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
     ),
     security((), ("bearer" = [])),
@@ -240,7 +242,7 @@ pub async fn localize(
     let (id, scene, options) = match admitted {
         Ok(admitted) => admitted,
         Err(error) => {
-            drain(request.into_body(), state.config.max_image_bytes).await;
+            drain(request, state.config.max_image_bytes).await;
             return Err(Problem(error));
         }
     };
@@ -249,15 +251,24 @@ pub async fn localize(
         Problem(error)
     };
     check_declared_length(&headers, state.config.max_image_bytes).map_err(count_error)?;
-    // Admission before the body is read bounds the bodies held in memory.
-    let admission = match state.compute.admit() {
-        Ok(admission) => admission,
-        Err(error) => {
-            drain(request.into_body(), state.config.max_image_bytes).await;
-            return Err(count_error(error));
-        }
-    };
-    let parsed = read_query(&state, &headers, request).await.map_err(count_error)?;
+    let overloaded = || Error::Overloaded { retry_after_s: state.config.retry_after_s };
+    // Overload is answered before the body is read when it can be seen then (no upload for nothing); the place
+    // itself is taken after the body has arrived (below), so a slow client never holds a worker or a queue slot.
+    if state.compute.is_full() {
+        drain(request, state.config.max_image_bytes).await;
+        return Err(count_error(overloaded()));
+    }
+    // Bodies being received hold one of `max_body_reads` places (bounding the bytes buffered) for at most
+    // `body_timeout`.
+    let body_place = state.body_reads.clone().try_acquire_owned().map_err(|_| count_error(overloaded()))?;
+    let body_timeout = state.config.transport.body_timeout;
+    let parsed = tokio::time::timeout(body_timeout, read_query(&state, &headers, request))
+        .await
+        .map_err(|_| Error::BodyTimeout { timeout_ms: body_timeout.as_millis() as u64 })
+        .and_then(|parsed| parsed)
+        .map_err(count_error)?;
+    drop(body_place);
+    let admission = state.compute.admit().map_err(count_error)?;
     let config = state.config.clone();
     let scene_id = id.clone();
     let job = admission.run(move || {

@@ -1,5 +1,6 @@
 //! The HTTP transport, and the only code that knows axum: the router ([`app`]), shared state, authentication,
-//! body limits, the metrics middleware and graceful shutdown ([`serve`]).
+//! body limits, the per-client bound and metrics middleware, and the connection loop with its bounded drain
+//! ([`serve`], `transport`).
 //!
 //! Handlers stay thin: extract, validate at the edge, call one library function on the compute pool, map the
 //! result. Errors leave through [`problem::Problem`] as RFC 9457 problem+json.
@@ -9,6 +10,7 @@ mod localize;
 pub mod openapi;
 pub mod problem;
 mod scenes;
+mod transport;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -18,7 +20,7 @@ use axum::Router;
 use axum::extract::{DefaultBodyLimit, Request, State};
 use axum::http::HeaderMap;
 use axum::middleware::{self, Next};
-use axum::response::Response;
+use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 
 use crate::Error;
@@ -26,7 +28,8 @@ use crate::compute::{ComputePool, GaugeGuard};
 use crate::config::ServeConfig;
 use crate::metrics::Metrics;
 use crate::scene::{SceneRegistry, SceneStore};
-use problem::ErrorCode;
+use problem::{ErrorCode, Problem};
+use tokio::sync::Semaphore;
 
 /// What every handler shares.
 #[derive(Debug, Clone)]
@@ -41,6 +44,13 @@ pub struct AppState {
     pub config: Arc<ServeConfig>,
     /// Set when shutdown begins: `/readyz` answers 503 while in-flight requests drain.
     pub draining: Arc<AtomicBool>,
+    /// Places for localize bodies being received (`max_body_reads`): bodies arrive before a compute place is
+    /// taken, so that a slow client holds one of these and never a worker or a queue slot (issue 18).
+    body_reads: Arc<Semaphore>,
+    /// Places for scene uploads being received or built (`max_concurrent_uploads`).
+    uploads: Arc<Semaphore>,
+    /// Requests in flight per client address (`max_requests_per_client`).
+    client_requests: transport::PerClient,
 }
 
 impl AppState {
@@ -67,6 +77,9 @@ impl AppState {
             registry: Arc::new(registry),
             compute,
             metrics,
+            body_reads: Arc::new(Semaphore::new(config.transport.max_body_reads)),
+            uploads: Arc::new(Semaphore::new(config.transport.max_concurrent_uploads)),
+            client_requests: transport::PerClient::default(),
             config: Arc::new(config),
             draining: Arc::new(AtomicBool::new(false)),
         })
@@ -78,8 +91,12 @@ fn tokens_equal(a: &str, b: &str) -> bool {
     a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
+/// The token of an `Authorization: Bearer <token>` header. The scheme is case-insensitive (RFC 9110 section
+/// 11.1), the token is not.
 fn bearer(headers: &HeaderMap) -> Option<&str> {
-    headers.get(axum::http::header::AUTHORIZATION)?.to_str().ok()?.strip_prefix("Bearer ")
+    let value = headers.get(axum::http::header::AUTHORIZATION)?.to_str().ok()?;
+    let (scheme, token) = value.split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start_matches(' '))
 }
 
 /// Management routes need the admin token; with none configured, management is refused.
@@ -94,6 +111,16 @@ pub(crate) fn require_admin(state: &AppState, headers: &HeaderMap) -> Result<(),
 /// Query and read routes need the query token when one is configured.
 pub(crate) fn require_query(state: &AppState, headers: &HeaderMap) -> Result<(), Error> {
     let Some(expected) = state.config.query_token.as_deref() else { return Ok(()) };
+    match bearer(headers) {
+        Some(given) if tokens_equal(given, expected) => Ok(()),
+        _ => Err(Error::Unauthorized),
+    }
+}
+
+/// `/metrics` needs the metrics token when one is configured, else the query token's rule: scene ids are in
+/// its labels, and they are no more public there than in `GET /v1/scenes`.
+pub(crate) fn require_metrics(state: &AppState, headers: &HeaderMap) -> Result<(), Error> {
+    let Some(expected) = state.config.metrics_token.as_deref() else { return require_query(state, headers) };
     match bearer(headers) {
         Some(given) if tokens_equal(given, expected) => Ok(()),
         _ => Err(Error::Unauthorized),
@@ -119,10 +146,20 @@ const DRAIN_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// Reads and discards up to `limit_bytes` of a body that will not be used, chunk by chunk (no buffering), so
 /// that a client still uploading when it is refused (unknown scene, bad token) reads the answer instead of a
-/// reset connection. Gives up at the limit or after [`DRAIN_TIMEOUT`].
-pub(crate) async fn drain(body: axum::body::Body, limit_bytes: usize) {
+/// reset connection. Gives up at the limit or after [`DRAIN_TIMEOUT`]. A client that sent `Expect:
+/// 100-continue` is waiting for leave to upload: reading its body would give that leave (hyper sends `100
+/// Continue` on the first read), so its body is left alone and the refusal goes out at once.
+pub(crate) async fn drain(request: Request, limit_bytes: usize) {
     use http_body_util::BodyExt;
-    let mut body = body;
+    let expects_continue = request
+        .headers()
+        .get(axum::http::header::EXPECT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.eq_ignore_ascii_case("100-continue"));
+    if expects_continue {
+        return;
+    }
+    let mut body = request.into_body();
     let mut seen = 0usize;
     let _ = tokio::time::timeout(DRAIN_TIMEOUT, async {
         while let Some(Ok(frame)) = body.frame().await {
@@ -135,11 +172,24 @@ pub(crate) async fn drain(body: axum::body::Body, limit_bytes: usize) {
     .await;
 }
 
-/// Counts in-flight requests, times them and counts problem responses by code.
+/// Bounds requests in flight per client address, counts in-flight requests, times them, turns the router's own
+/// error responses into problems and counts problem responses by code.
 async fn observe(State(state): State<AppState>, request: Request, next: Next) -> Response {
     let _in_flight = GaugeGuard::inc(&state.metrics.in_flight);
     let started = Instant::now();
-    let response = next.run(request).await;
+    let client = transport::client_address(&request);
+    let place = client.map(|address| {
+        state.client_requests.try_take(address.ip(), state.config.transport.max_requests_per_client)
+    });
+    let response = if let Some(None) = place {
+        // Drained like every refusal before the body (see `drain`), so that the client reads the 429.
+        drain(request, state.config.max_image_bytes).await;
+        Problem(Error::TooManyRequests { retry_after_s: state.config.retry_after_s }).into_response()
+    } else {
+        let method = request.method().clone();
+        problem::as_problem(next.run(request).await, &method).await
+    };
+    drop(place);
     state.metrics.request_seconds.observe(started.elapsed().as_secs_f64());
     if let Some(ErrorCode(code)) = response.extensions().get::<ErrorCode>() {
         state.metrics.errors_total.with_label_values(&[code]).inc();
@@ -173,21 +223,23 @@ pub fn app(state: AppState) -> Router {
         .with_state(state)
 }
 
-/// Serves `app` on `listener` until `shutdown` resolves, then stops accepting and drains in-flight requests.
+/// Serves `app` on `listener` until `shutdown` resolves, then stops accepting and lets in-flight requests
+/// finish for at most `drain_timeout`; connections still open then are closed.
 pub async fn serve(
     state: AppState,
     listener: tokio::net::TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), Error> {
     let draining = state.draining.clone();
+    let limits = state.config.transport.clone();
+    let drain_timeout_ms = limits.drain_timeout.as_millis() as u64;
     let address = listener.local_addr().map_err(|e| Error::Internal(e.to_string()))?;
     tracing::info!(%address, scenes = state.registry.len(), "serving");
-    axum::serve(listener, app(state))
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            draining.store(true, Ordering::SeqCst);
-            tracing::info!("shutting down: draining in-flight requests");
-        })
-        .await
-        .map_err(|e| Error::Internal(format!("server failed: {e}")))
+    let on_shutdown = move || {
+        draining.store(true, Ordering::SeqCst);
+        tracing::info!(drain_timeout_ms, "shutting down: draining in-flight requests");
+    };
+    let closed = transport::serve_connections(listener, app(state), &limits, shutdown, on_shutdown).await;
+    tracing::info!(closed, "stopped");
+    Ok(())
 }

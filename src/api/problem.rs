@@ -43,10 +43,15 @@ pub fn status(error: &Error) -> StatusCode {
         Error::Unauthorized => StatusCode::UNAUTHORIZED,
         Error::ManagementDisabled => StatusCode::FORBIDDEN,
         Error::SceneNotFound(_) | Error::RouteNotFound(_) => StatusCode::NOT_FOUND,
+        Error::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
+        Error::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        Error::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
+        Error::TooManyRequests { .. } => StatusCode::TOO_MANY_REQUESTS,
         Error::BodyTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
-        Error::ImageTooLarge { .. } | Error::InvalidModel(_) | Error::InvalidContract(_) => {
-            StatusCode::UNPROCESSABLE_ENTITY
-        }
+        Error::ImageTooLarge { .. }
+        | Error::ImageShape { .. }
+        | Error::InvalidModel(_)
+        | Error::InvalidContract(_) => StatusCode::UNPROCESSABLE_ENTITY,
         Error::Overloaded { .. } | Error::Timeout { .. } => StatusCode::SERVICE_UNAVAILABLE,
         Error::Io { .. }
         | Error::Format { .. }
@@ -83,8 +88,12 @@ impl IntoResponse for Problem {
         let mut response = (status(&self.0), body).into_response();
         let headers = response.headers_mut();
         headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
-        if let Error::Overloaded { retry_after_s } = self.0 {
+        if let Error::Overloaded { retry_after_s } | Error::TooManyRequests { retry_after_s } = self.0 {
             headers.insert(header::RETRY_AFTER, HeaderValue::from(retry_after_s));
+        }
+        if let Error::BodyTimeout { .. } = self.0 {
+            // The connection's framing is unknown after a cut-off body: the client must reconnect.
+            headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
         }
         if let Error::Timeout { .. } = self.0 {
             headers.insert(header::RETRY_AFTER, HeaderValue::from(1));
@@ -101,3 +110,45 @@ impl IntoResponse for Problem {
 /// The stable code of a problem response, attached for the metrics middleware.
 #[derive(Debug, Clone, Copy)]
 pub struct ErrorCode(pub &'static str);
+
+/// Largest body of a router-made error response read back to become a problem's `detail`.
+const ROUTER_DETAIL_BYTES: usize = 1024;
+
+/// A response the router or an extractor made for an error (405 for a method a route lacks, 400 for an
+/// unparsable path, 415, ...: empty or plain text) as problem+json like every other error, its headers
+/// (`Allow`) kept. Successes, problems, and error answers a handler made on purpose with a typed body (the JSON
+/// of `/readyz` while draining) pass unchanged.
+pub async fn as_problem(response: Response, method: &axum::http::Method) -> Response {
+    let status = response.status();
+    let typed_body = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| !v.starts_with("text/plain"));
+    if !(status.is_client_error() || status.is_server_error())
+        || response.extensions().get::<ErrorCode>().is_some()
+        || typed_body
+    {
+        return response;
+    }
+    let (parts, body) = response.into_parts();
+    let text = axum::body::to_bytes(body, ROUTER_DETAIL_BYTES)
+        .await
+        .map(|bytes| String::from_utf8_lossy(&bytes).trim().to_owned())
+        .unwrap_or_default();
+    let detail = if text.is_empty() { status.canonical_reason().unwrap_or("error").to_owned() } else { text };
+    let error = match status {
+        StatusCode::METHOD_NOT_ALLOWED => Error::MethodNotAllowed(method.to_string()),
+        StatusCode::NOT_FOUND => Error::RouteNotFound(detail),
+        StatusCode::UNSUPPORTED_MEDIA_TYPE => Error::UnsupportedMediaType(detail),
+        status if status.is_client_error() => Error::InvalidRequest(detail),
+        _ => Error::Internal(detail),
+    };
+    let mut problem = Problem(error).into_response();
+    for (name, value) in &parts.headers {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            problem.headers_mut().insert(name.clone(), value.clone());
+        }
+    }
+    problem
+}

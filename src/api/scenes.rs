@@ -129,9 +129,10 @@ pub async fn show(
         (status = 400, description = "Invalid scene id", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 401, description = "Missing or wrong admin token", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 403, description = "Management disabled (no admin token configured)", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 408, description = "The body did not arrive within upload_timeout_ms", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 422, description = "Not ONNX, no or bad contract, or the graph fails to build or run", body = ProblemDetails, content_type = "application/problem+json"),
-        (status = 503, description = "Overloaded", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 503, description = "Overloaded, or another upload in progress (max_concurrent_uploads)", body = ProblemDetails, content_type = "application/problem+json"),
     ),
     security(("bearer" = [])),
 )]
@@ -149,20 +150,32 @@ pub async fn register(
     let id = match checked {
         Ok(id) => id,
         Err(error) => {
-            drain(request.into_body(), state.config.max_image_bytes).await;
+            drain(request, state.config.max_image_bytes).await;
             return Err(Problem(error));
         }
     };
     check_declared_length(&headers, limit_bytes)?;
-    let bytes = Bytes::from_request(request, &state).await.map_err(|e: BytesRejection| {
-        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            Error::BodyTooLarge { limit_bytes }
-        } else {
-            Error::InvalidRequest(format!("cannot read body: {}", e.body_text()))
-        }
-    })?;
+    // One place per upload from before its body is read until its model is built: uploads are buffered whole
+    // (up to 512 MiB) and building one takes a worker, so their number is bounded (`max_concurrent_uploads`).
+    let upload = state
+        .uploads
+        .clone()
+        .try_acquire_owned()
+        .map_err(|_| Error::Overloaded { retry_after_s: state.config.retry_after_s })?;
+    let timeout = state.config.transport.upload_timeout;
+    let bytes = tokio::time::timeout(timeout, Bytes::from_request(request, &state))
+        .await
+        .map_err(|_| Error::BodyTimeout { timeout_ms: timeout.as_millis() as u64 })?
+        .map_err(|e: BytesRejection| {
+            if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                Error::BodyTooLarge { limit_bytes }
+            } else {
+                Error::InvalidRequest(format!("cannot read body: {}", e.body_text()))
+            }
+        })?;
     let registry = state.registry.clone();
     let result = state.compute.run(move || registry.register(id, &bytes)).await.and_then(|r| r);
+    drop(upload);
     let counter = |operation: &str, outcome: &str| {
         state.metrics.scene_operations_total.with_label_values(&[operation, outcome]).inc();
     };

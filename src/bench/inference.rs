@@ -122,7 +122,7 @@ pub fn run(config: &InferenceBenchConfig) -> Result<InferenceBenchReport, Error>
     let input = match &config.image {
         Some(path) => {
             let image_bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-            let image = crate::decode::decode_image(&image_bytes, u64::MAX)?;
+            let image = crate::decode::decode_image(&image_bytes, &crate::decode::DecodeLimits::UNBOUNDED)?;
             // Intrinsics do not change the network's input; any valid camera will do.
             let (w, h) = (f64::from(image.width()), f64::from(image.height()));
             let camera = crate::geometry::Camera::pinhole(w, w, w / 2.0, h / 2.0)?;

@@ -1,0 +1,153 @@
+//! Shared by the black-box test binaries: the `ascore` binary as a child process on a loopback port, its memory
+//! read from /proc, and the shared RedKitchen frames.
+#![allow(dead_code)] // Each test binary uses its own part.
+
+use std::io::Read;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// The admin token the servers of the tests are started with.
+pub const ADMIN_TOKEN: &str = "test-admin-token-0123456789";
+
+/// The crate's root.
+pub fn manifest_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The bundled dense demo scene.
+pub fn demo_model() -> Vec<u8> {
+    std::fs::read(manifest_dir().join("models/redkitchen.onnx"))
+        .expect("the bundled demo scene models/redkitchen.onnx")
+}
+
+/// A shared RedKitchen frame's colour JPEG.
+pub fn frame_jpeg(index: usize) -> Vec<u8> {
+    let path =
+        manifest_dir().join(format!("../shared/data/7scenes-redkitchen/frames/frame-{index:06}.color.jpg"));
+    std::fs::read(path).expect("shared RedKitchen frame")
+}
+
+/// The `ascore` binary as a child process, its address read from its log; SIGKILLed on drop if still running.
+pub struct ServerProcess {
+    child: Child,
+    /// Where it listens.
+    pub address: SocketAddr,
+    log: Arc<Mutex<String>>,
+}
+
+impl ServerProcess {
+    /// Starts `ascore serve` on 127.0.0.1:0 over `scenes` with the admin token and `env` (`ASCORE_*` settings).
+    pub fn start(scenes: &Path, env: &[(&str, &str)]) -> Self {
+        let mut command = Command::new(env!("CARGO_BIN_EXE_ascore"));
+        command
+            .args(["serve", "--listen", "127.0.0.1:0", "--scenes"])
+            .arg(scenes)
+            .env("ASCORE_ADMIN_TOKEN", ADMIN_TOKEN)
+            .env("ASCORE_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stderr(Stdio::piped());
+        for (key, value) in env {
+            command.env(key, value);
+        }
+        let mut child = command.spawn().expect("spawn ascore serve");
+        let mut stderr = child.stderr.take().expect("stderr");
+        let log = Arc::new(Mutex::new(String::new()));
+        let (sender, receiver) = std::sync::mpsc::channel();
+        let kept = log.clone();
+        std::thread::spawn(move || {
+            let mut line = String::new();
+            let mut byte = [0u8; 1];
+            while stderr.read(&mut byte).map(|n| n == 1).unwrap_or(false) {
+                line.push(byte[0] as char);
+                if line.ends_with('\n') {
+                    if let Some(rest) = line.split("address=").nth(1) {
+                        let address: String = rest.chars().take_while(|c| !c.is_whitespace()).collect();
+                        let _ = sender.send(address);
+                    }
+                    kept.lock().expect("log").push_str(&line);
+                    line.clear();
+                }
+            }
+        });
+        let address = receiver.recv_timeout(Duration::from_secs(60)).expect("server printed its address");
+        let address = address.trim_end_matches(|c: char| !c.is_ascii_digit()).parse().expect("address");
+        Self { child, address, log }
+    }
+
+    /// `http://ADDRESS{path}`.
+    pub fn url(&self, path: &str) -> String {
+        format!("http://{}{path}", self.address)
+    }
+
+    /// What the server logged so far.
+    pub fn log(&self) -> String {
+        self.log.lock().expect("log").clone()
+    }
+
+    fn status_kib(&self, field: &str) -> u64 {
+        let status =
+            std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).expect("/proc status");
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(field))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            .unwrap_or_else(|| panic!("{field} in /proc/PID/status"))
+    }
+
+    /// Resident memory now, in MiB.
+    pub fn rss_mib(&self) -> f64 {
+        self.status_kib("VmRSS:") as f64 / 1024.0
+    }
+
+    /// Peak resident memory since the last [`reset_peak`](Self::reset_peak), in MiB.
+    pub fn peak_rss_mib(&self) -> f64 {
+        self.status_kib("VmHWM:") as f64 / 1024.0
+    }
+
+    /// Resets the peak to the current resident memory (Linux: `5` to /proc/PID/clear_refs).
+    pub fn reset_peak(&self) {
+        std::fs::write(format!("/proc/{}/clear_refs", self.child.id()), "5").expect("reset VmHWM");
+    }
+
+    /// Whether the process is still running.
+    pub fn alive(&mut self) -> bool {
+        self.child.try_wait().expect("try_wait").is_none()
+    }
+
+    /// Sends SIGTERM.
+    pub fn terminate(&self) {
+        let status =
+            Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status().expect("kill");
+        assert!(status.success(), "kill -TERM");
+    }
+
+    /// Waits up to `timeout` for the process to exit; the time it took, or `None`.
+    pub fn wait_exit(&mut self, timeout: Duration) -> Option<Duration> {
+        let started = Instant::now();
+        while started.elapsed() < timeout {
+            if !self.alive() {
+                return Some(started.elapsed());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
+
+    /// SIGKILL and reap.
+    pub fn kill(mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        if self.alive() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
