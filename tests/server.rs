@@ -553,6 +553,12 @@ fn bad_input_gets_a_problem_with_a_code_and_changes_nothing() {
         let body: Value = serde_json::from_str(&body).expect("problem JSON");
         assert_eq!((status, body["code"].as_str()), (413, Some("body_too_large")), "{method} {path}: {body}");
     }
+    // Regression: a refused upload that sent `Expect: 100-continue` was drained, and the drain's first read made
+    // hyper send `100 Continue`, so the client uploaded the whole model before its 401 (expect_continue
+    // asserts that no 100 came).
+    let (status, _, body) =
+        expect_continue(server.address, "PUT", "/v1/scenes/other", 1 << 20, Some("wrong-token"));
+    assert_eq!(status, 401, "{body}");
 
     // Nothing changed: the same scene with the same checksum, no stray files, and it still localizes.
     let scenes_after: Value = client.get(server.url("/v1/scenes")).send().expect("GET").json().expect("JSON");
