@@ -8,7 +8,7 @@ import torch
 
 from ascore_train.data import open_dataset, select_frames
 from ascore_train.targets import load_cache, prepare_cache
-from ascore_train.train import TrainConfig, coordinate_loss, load_checkpoint, train
+from ascore_train.train import TrainConfig, coordinate_loss, load_checkpoint, reprojection_loss, train
 
 HEIGHT, WIDTH = 48, 64
 
@@ -71,3 +71,94 @@ def test_resume_matches_an_uninterrupted_run(cache, tmp_path):
     a = load_checkpoint(tmp_path / "a" / "checkpoint.pt")["model"]
     b = load_checkpoint(tmp_path / "b" / "checkpoint.pt")["model"]
     assert max((a[k] - b[k]).abs().max().item() for k in a) < 1e-6
+
+
+def _camera_batch(points_n3):
+    """One frame seen by a camera at the origin (world = camera axes), f = 100, principal point (12, 8), 3 x 4 cells;
+    targets are the points on the cell centres' rays at depth 2 m."""
+    k = np.array([[100.0, 0.0, 12.0], [0.0, 100.0, 8.0], [0.0, 0.0, 1.0]])
+    rows, cols = np.meshgrid(np.arange(2), np.arange(3), indexing="ij")
+    u, v = cols * 8 + 4.0, rows * 8 + 4.0
+    target = np.stack([(u - 12.0) / 100.0 * 2.0, (v - 8.0) / 100.0 * 2.0, np.full(u.shape, 2.0)])
+    projection = k @ np.eye(4)[:3]
+    as_tensor = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
+    pred = as_tensor(target).clone() if points_n3 is None else as_tensor(points_n3.T.reshape(3, 2, 3))
+    return pred, as_tensor(target), torch.ones(1, 2, 3, dtype=torch.bool), as_tensor(projection)
+
+
+def test_reprojection_loss_and_its_validity_rules():
+    pred, target, valid, projection = _camera_batch(None)
+    loss, errors, used = reprojection_loss(pred, target, valid, projection)
+    assert loss.item() == pytest.approx(0.0, abs=1e-6) and bool(used.all())
+    cells = target[0].reshape(3, -1).T.clone()
+    # Cell 0 slides 5 cm along its own ray: no reprojection error (the 3D error is 5 cm but under the tolerance).
+    ray = cells[0] / torch.linalg.vector_norm(cells[0])
+    cells[0] += 0.05 * ray
+    # Cell 1 moves 2 cm sideways at 2 m: 1 px at f = 100.
+    cells[1, 0] += 0.02
+    # Cell 2 is 0.3 m from its target (over the 0.1 m tolerance): its 3D error counts.
+    cells[2, 1] += 0.3
+    # Cell 3 sits 0.05 m in front of the camera (closer than 0.1 m): 3D error.
+    cells[3] = torch.tensor([cells[3, 0] / 40.0, cells[3, 1] / 40.0, 0.05])
+    # Cell 4 is behind the camera: 3D error.
+    cells[4, 2] = -2.0
+    pred = cells.T.reshape(1, 3, 2, 3)
+    loss, errors, used = reprojection_loss(pred, target, valid, projection)
+    assert used.tolist() == [True, True, False, False, False, True]
+    expected_3d = torch.linalg.vector_norm(cells - target[0].reshape(3, -1).T, dim=1)
+    expected = (0.0 + 1.0 + expected_3d[2] + expected_3d[3] + expected_3d[4] + 0.0) / 6
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-4)
+    assert errors.tolist() == pytest.approx(expected_3d.tolist(), abs=1e-6)
+    # Over the hard clamp (1000 px) the 3D error counts; between the soft clamp (100 px) and it, sqrt(e * 100).
+    pred, target, valid, projection = _camera_batch(None)
+    kwargs = dict(tolerance_m=10.0)
+    pred[0, 0, 0, 0] += 1.0  # 1 m sideways at 2 m: 50 px, under the soft clamp
+    pred[0, 0, 0, 1] += 6.0  # 300 px: soft-clamped to sqrt(300 * 100)
+    pred[0, 0, 0, 2] += 30.0  # 1500 px: over the hard clamp, 3D error 30 m
+    loss, _, used = reprojection_loss(pred, target, valid, projection, **kwargs)
+    assert used.tolist() == [True, True, False, True, True, True]
+    expected = (50.0 + (300.0 * 100.0) ** 0.5 + 30.0) / 6
+    assert loss.item() == pytest.approx(expected, rel=1e-3)
+
+
+def test_reprojection_phase_fine_tune_and_bias_check(cache, tmp_path):
+    common = dict(cache=str(cache), preset="cpu-small", batch_size=2, workers=0, progress=False, checkpoint_every=0)
+    train(TrainConfig(out_dir=str(tmp_path / "a"), iterations=3, bias_check=False, **common))
+    summary = train(
+        TrainConfig(
+            out_dir=str(tmp_path / "b"),
+            iterations=4,
+            reprojection_from=2,
+            init_from=str(tmp_path / "a" / "checkpoint.pt"),
+            **common,
+        )
+    )
+    assert summary["iterations"] == 4 and all(np.isfinite(summary["losses_m"]))
+    a = load_checkpoint(tmp_path / "a" / "checkpoint.pt")
+    b = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert torch.equal(a["model"]["scene_centre_xyz_m"], b["model"]["scene_centre_xyz_m"])  # kept from init_from
+    check = summary["bias_check"]["summary"]
+    assert check["frames"] == 4 and check["overall_scale"] is not None
+    assert json.loads((tmp_path / "b" / "bias_check.json").read_text())["summary"]["frames"] == 4
+
+
+def test_augment_probability_leaves_a_share_of_samples_as_they_are(cache):
+    from ascore_train.augment import AugmentConfig
+    from ascore_train.train import TrainingSamples
+
+    _, samples = load_cache(cache)
+    keys = [(i % len(samples), 1000 + i) for i in range(40)]
+    plain = TrainingSamples(samples, None)
+    always = TrainingSamples(samples, AugmentConfig())
+    half = TrainingSamples(samples, AugmentConfig(probability=0.5))
+    never = TrainingSamples(samples, AugmentConfig(probability=0.0))
+    same_as_plain = []
+    for key in keys:
+        expected = plain[key]
+        assert all(torch.equal(a, b) for a, b in zip(never[key], expected, strict=True))
+        warped = half[key]
+        is_plain = all(torch.equal(a, b) for a, b in zip(warped, expected, strict=True))
+        if not is_plain:  # a warped sample is exactly the one probability 1.0 gives for that key
+            assert all(torch.equal(a, b) for a, b in zip(warped, always[key], strict=True))
+        same_as_plain.append(is_plain)
+    assert 10 <= sum(same_as_plain) <= 30

@@ -28,6 +28,9 @@ class AugmentConfig:
     rotation_deg: float = 30.0
     shear_deg: float = 10.0
     translation_fraction: float = 0.2
+    # Share of training samples that are warped at all; the rest are the cached frame as it is (the query
+    # distribution). 1.0 = every sample (the reference recipe). See train.TrainingSamples.
+    probability: float = 1.0
 
 
 def random_affine(rng: np.random.Generator, height: int, width: int, config: AugmentConfig) -> np.ndarray:

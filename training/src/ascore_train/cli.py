@@ -78,6 +78,24 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--checkpoint-every", type=int, default=200)
     train.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     train.add_argument("--stop-at", type=int, help="end this run at this iteration (continue later with --resume)")
+    train.add_argument(
+        "--reprojection-from",
+        type=int,
+        help="dense: from this iteration on, train on the reprojection error with DSAC*'s validity rules (cells "
+        "behind the camera, closer than 0.1 m, over 1000 px or over 0.1 m from their target keep the 3D loss); "
+        "default: 3D loss throughout",
+    )
+    train.add_argument(
+        "--augment-probability",
+        type=float,
+        default=0.5,
+        help="dense: share of training samples that are warped, the rest are seen as queries are (default 0.5; "
+        "1.0 = the reference recipe, which biases the coordinate maps, issue 21)",
+    )
+    train.add_argument("--init-from", help="dense: start from this checkpoint's weights with a fresh optimiser")
+    train.add_argument(
+        "--no-bias-check", action="store_true", help="dense: skip the scale/bias check on the training frames"
+    )
 
     export = commands.add_parser("export", help="export a checkpoint to ONNX with the contract embedded")
     export.add_argument("--checkpoint", required=True)
@@ -95,6 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluate.add_argument("--min-inliers", type=int, default=10)
     evaluate.add_argument("--threads", type=int)
+    evaluate.add_argument(
+        "--bias-check",
+        action="store_true",
+        help="dense: also fit a similarity of the depth targets onto the predictions per frame and overall, and the "
+        "PnP position error in camera axes (run it on the mapping frames); warns when the scale is off by > 1 %%",
+    )
 
     golden = commands.add_parser("golden", help="write the golden input and output tensors for the server's tests")
     golden.add_argument("--model", required=True, help="an exported .onnx scene model")
@@ -142,11 +166,19 @@ def _run(args) -> int:
     if args.command == "evaluate":
         from .evaluate import evaluate, write_report
 
+        dataset = _open(args)
         report = evaluate(
-            args.model, _open(args), threshold_px=args.threshold_px, min_inliers=args.min_inliers, threads=args.threads
+            args.model, dataset, threshold_px=args.threshold_px, min_inliers=args.min_inliers, threads=args.threads
         )
+        if args.bias_check:
+            from .bias import format_bias
+            from .evaluate import evaluate_bias
+
+            report["bias_check"] = evaluate_bias(args.model, dataset, args.threshold_px or 10.0, args.threads)
         write_report(report, args.json)
         print(json.dumps(report["summary"], indent=2))
+        if args.bias_check:
+            print(format_bias(report["bias_check"]["summary"]))
         return 0
     if args.command == "golden":
         from .golden import write_golden
@@ -255,11 +287,25 @@ def _train(args) -> int:
         checkpoint_every=args.checkpoint_every,
         resume=args.resume,
         stop_at=args.stop_at,
+        **(
+            {}
+            if sparse
+            else {
+                "reprojection_from": args.reprojection_from,
+                "init_from": args.init_from,
+                "augment_probability": args.augment_probability,
+                "bias_check": not args.no_bias_check,
+            }
+        ),
     )
     summary = run(config)
     last = summary["losses_m"][-1] if summary["losses_m"] else None
     mode = "sparse, " if sparse else ""
     print(f"{summary['checkpoint']}: {mode}{summary['iterations']} iterations, last loss {last} m")
+    if summary.get("bias_check"):
+        from .bias import format_bias
+
+        print(format_bias(summary["bias_check"]["summary"]))
     return 0
 
 

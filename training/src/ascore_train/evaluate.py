@@ -181,6 +181,49 @@ def evaluate(
     }
 
 
+def onnx_predictor(model_path: str | Path, threads: int | None = None):
+    """(contract, predict) for a dense ONNX model: predict(image_hw uint8 at the input size) -> coords_3hw, world
+    metres (the scene offset added when the graph does not)."""
+    contract = read_contract(model_path)
+    if contract.get("mode") != "dense":
+        raise ExportError(f"{model_path}: the bias check needs a dense model, not {contract.get('mode')!r}")
+    session = onnx_session(model_path, threads)
+    offset = np.asarray(contract.get("scene_offset", [0.0, 0.0, 0.0]), dtype=np.float32).reshape(3, 1, 1)
+
+    def predict(image_hw: np.ndarray) -> np.ndarray:
+        image_b1hw = (image_hw.astype(np.float32) / 255.0 * 2.0 - 1.0)[None, None]
+        (coords_b3hw,) = session.run(None, {INPUT_NAME: image_b1hw})
+        coords_3hw = coords_b3hw[0]
+        return coords_3hw if contract.get("scene_offset_applied") == "in_graph" else coords_3hw + offset
+
+    return contract, predict
+
+
+def evaluate_bias(
+    model_path: str | Path,
+    dataset: Dataset,
+    threshold_px: float = 10.0,
+    threads: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """bias.bias_check of a dense ONNX model on `dataset`'s frames (which need depth: normally the mapping
+    frames), targets computed as `prepare` does at the model's input size."""
+    from tqdm import tqdm
+
+    from .bias import bias_check
+    from .targets import prepare_frame
+
+    contract, predict = onnx_predictor(model_path, threads)
+    height, width = contract["input"]["height"], contract["input"]["width"]
+    if any(frame.depth_path is None for frame in dataset.frames):
+        raise AscoreError("--bias-check needs frames with depth (the model's mapping frames)")
+    samples = (
+        prepare_frame(frame, height, width)
+        for frame in tqdm(dataset.frames, desc="bias check", unit="frame", disable=not progress)
+    )
+    return bias_check(predict, samples, threshold_px)
+
+
 def write_report(report: dict, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

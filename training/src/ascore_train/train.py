@@ -10,6 +10,14 @@ whatever the number of loader workers.
 
 The scene centre (mean of all valid training coordinates) is stored in the model's `scene_centre_xyz_m` buffer,
 so the network regresses coordinates relative to it and still outputs world coordinates.
+
+Issue 21: a model trained on warped frames only (every sample augmented, the reference recipe) compresses the rays
+of unwarped queries toward the image centre, so PnP puts the camera too far back. `augment_probability` (default
+0.5) leaves a share of the samples unwarped, as the queries are; training/README.md has the measurements. The
+reprojection phase (`reprojection_from`, off by default) trains from that iteration on the reprojection error under
+the frame's true pose and (augmented) intrinsics, with DSAC*'s validity rules (`reprojection_loss`); it was measured
+and did not remove that bias. `init_from` starts a run from another checkpoint's weights with a fresh optimiser
+(fine-tuning). At the end of every run the model is checked on its unaugmented training frames (`bias.bias_check`).
 """
 
 from __future__ import annotations
@@ -63,6 +71,63 @@ def coordinate_loss(
     return errors.mean(), errors
 
 
+# DSAC* (train_init.py) defaults, in pixels of the network input and metres: a cell is supervised by its
+# reprojection error only when its prediction is in front of the camera by at least MIN_DEPTH_M, reprojects within
+# HARD_CLAMP_PX and lies within INIT_TOLERANCE_M of its target; otherwise by its 3D error toward the target.
+# Errors above SOFT_CLAMP_PX grow as sqrt(e * SOFT_CLAMP_PX).
+MIN_DEPTH_M = 0.1
+HARD_CLAMP_PX = 1000.0
+SOFT_CLAMP_PX = 100.0
+INIT_TOLERANCE_M = 0.1
+
+
+def reprojection_loss(
+    pred_b3hw: torch.Tensor,
+    target_b3hw: torch.Tensor,
+    valid_bhw: torch.Tensor,
+    projection_b34: torch.Tensor,
+    tolerance_m: float = INIT_TOLERANCE_M,
+    min_depth_m: float = MIN_DEPTH_M,
+    hard_clamp_px: float = HARD_CLAMP_PX,
+    soft_clamp_px: float = SOFT_CLAMP_PX,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(loss, per-valid-cell 3D errors in metres, per-valid-cell flag "supervised by reprojection"), fp32.
+
+    `projection_b34` maps a world point X to the homogeneous pixel of the (warped) input image, [u z, v z, z] with
+    z the depth in the camera (A K [R | t], A the augmentation's affine); the cell centres (8j+4, 8i+4) are the
+    pixels the cells must reproject to. A reprojection cell contributes its (soft-clamped) error in pixels of the
+    network input, any other valid cell its 3D error in metres, as DSAC* does (so the reprojection cells dominate).
+    Mean over valid cells."""
+    pred = pred_b3hw.float()
+    b, _, h, w = pred.shape
+    errors_3d_bhw = torch.linalg.vector_norm(pred - target_b3hw.float(), dim=1)
+    homogeneous_b4n = torch.cat([pred.reshape(b, 3, h * w), pred.new_ones(b, 1, h * w)], dim=1)
+    projected_b3n = torch.bmm(projection_b34.float(), homogeneous_b4n)
+    depth_bn = projected_b3n[:, 2]
+    safe_depth_bn = torch.where(depth_bn > min_depth_m, depth_bn, torch.ones_like(depth_bn))
+    pixels_b2n = projected_b3n[:, :2] / safe_depth_bn[:, None]
+    rows, cols = torch.meshgrid(torch.arange(h, device=pred.device), torch.arange(w, device=pred.device), indexing="ij")
+    centres_2n = torch.stack([cols.reshape(-1) * 8 + 4, rows.reshape(-1) * 8 + 4]).to(pred.dtype)
+    reprojection_bn = torch.linalg.vector_norm(pixels_b2n - centres_2n[None], dim=1)
+    use_bn = (depth_bn > min_depth_m) & (reprojection_bn < hard_clamp_px)
+    use_bn = use_bn & (errors_3d_bhw.reshape(b, -1) < tolerance_m)
+    softened_bn = torch.sqrt(reprojection_bn.clamp(min=soft_clamp_px) * soft_clamp_px)
+    clamped_bn = torch.where(reprojection_bn > soft_clamp_px, softened_bn, reprojection_bn)
+    per_cell_bn = torch.where(use_bn, clamped_bn, errors_3d_bhw.reshape(b, -1))
+    valid_bn = valid_bhw.reshape(b, -1)
+    if not bool(valid_bn.any()):
+        return pred.sum() * 0.0, errors_3d_bhw[valid_bhw], use_bn[valid_bn]
+    return per_cell_bn[valid_bn].mean(), errors_3d_bhw.reshape(b, -1)[valid_bn], use_bn[valid_bn]
+
+
+def projection_matrix(k_in: np.ndarray, world_from_camera: np.ndarray, target_from_source: np.ndarray | None):
+    """3x4 A K [R | t] of a (warped) training image; see `reprojection_loss`."""
+    affine = np.eye(3)
+    if target_from_source is not None:
+        affine[:2] = target_from_source
+    return (affine @ k_in @ np.linalg.inv(world_from_camera)[:3]).astype(np.float32)
+
+
 def scene_centre_xyz_m(samples: list[FrameSample]) -> np.ndarray:
     """Mean of all valid cell targets of the training frames, metres, world frame."""
     total = np.zeros(3)
@@ -76,7 +141,8 @@ def scene_centre_xyz_m(samples: list[FrameSample]) -> np.ndarray:
 
 
 class TrainingSamples(torch.utils.data.Dataset):
-    """Cached frames -> (image_1hw in [-1, 1], coords_3hw, valid_hw); keys are (frame index, augmentation seed)."""
+    """Cached frames -> (image_1hw in [-1, 1], coords_3hw, valid_hw, projection_34); keys are (frame index,
+    augmentation seed). projection_34 is for `reprojection_loss`."""
 
     def __init__(self, samples: list[FrameSample], augment: AugmentConfig | None):
         self.samples = samples
@@ -88,16 +154,26 @@ class TrainingSamples(torch.utils.data.Dataset):
     def __getitem__(self, key: tuple[int, int]):
         index, seed = key
         sample = self.samples[index]
-        if self.augment is None:
+        plain = self.augment is None
+        if not plain and self.augment.probability < 1.0:
+            # A generator of its own, so that probability 1.0 keeps the warps of earlier runs bit for bit.
+            plain = bool(np.random.default_rng([seed, 1]).uniform() >= self.augment.probability)
+        if plain:
             image_hw = sample.image_hw.astype(np.float32)
-            coords_3hw, valid_hw = sample.coords_3hw, sample.valid_hw
+            coords_3hw, valid_hw, target_from_source = sample.coords_3hw, sample.valid_hw, None
         else:
             rng = np.random.default_rng(seed)
-            image_hw, coords_3hw, valid_hw, _ = augment_sample(
+            image_hw, coords_3hw, valid_hw, target_from_source = augment_sample(
                 sample.image_hw, sample.depth_mm_hw, sample.k_in, sample.world_from_camera, rng, self.augment
             )
         image_1hw = torch.from_numpy(image_hw / 255.0 * 2.0 - 1.0).float()[None]
-        return image_1hw, torch.from_numpy(np.ascontiguousarray(coords_3hw)), torch.from_numpy(valid_hw)
+        projection_34 = projection_matrix(sample.k_in, sample.world_from_camera, target_from_source)
+        return (
+            image_1hw,
+            torch.from_numpy(np.ascontiguousarray(coords_3hw)),
+            torch.from_numpy(valid_hw),
+            torch.from_numpy(projection_34),
+        )
 
 
 class BatchKeys(Sampler):
@@ -130,12 +206,18 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda
     precision: str = "auto"  # auto (bf16 autocast on CPU, bf16/fp16 on CUDA) | fp32
     augment: bool = True
+    # Share of samples warped (AugmentConfig.probability). 0.5, not the reference's 1.0: a model that never sees an
+    # unwarped frame shrinks its coordinate maps toward the image centre on real queries (issue 21, training/README).
+    augment_probability: float = 0.5
     workers: int = 1
     checkpoint_every: int = 200
     resume: bool = False
     stop_at: int | None = None  # end this run early at this iteration (time-boxed runs); resume continues it
     threads: int | None = None
     progress: bool = True
+    reprojection_from: int | None = None  # iteration from which the loss is reprojection_loss (None: 3D loss only)
+    init_from: str | None = None  # a checkpoint whose weights (and scene centre) start a fresh run
+    bias_check: bool = True  # check the final model on its training frames (bias.bias_check)
     extra: dict = field(default_factory=dict)
 
 
@@ -292,6 +374,11 @@ def train(config: TrainConfig) -> dict:
             )
         model.load_state_dict(payload["model"])
         start = int(payload["iteration"])
+    elif config.init_from:
+        source = load_checkpoint(config.init_from)
+        if source.get("mode") == "sparse" or source["preset"] != config.preset:
+            raise CheckpointError(f"{config.init_from}: preset {source['preset']} cannot start a {config.preset} run")
+        model.load_state_dict(source["model"])  # its scene centre too: the weights regress relative to it
     else:
         centre = scene_centre_xyz_m(samples)
         model.scene_centre_xyz_m.copy_(torch.from_numpy(centre).float())
@@ -300,7 +387,10 @@ def train(config: TrainConfig) -> dict:
     end = min(config.iterations, config.stop_at) if config.stop_at is not None else config.iterations
     if config.schedule not in ("scaled", "paper"):
         raise CheckpointError(f"unknown schedule {config.schedule!r}; use scaled or paper")
-    dataset = TrainingSamples(samples, AugmentConfig() if config.augment else None)
+    if not 0.0 <= config.augment_probability <= 1.0:
+        raise CheckpointError(f"augment probability {config.augment_probability} is not in [0, 1]")
+    augment = AugmentConfig(probability=config.augment_probability) if config.augment else None
+    dataset = TrainingSamples(samples, augment)
     loader = DataLoader(
         dataset,
         batch_sampler=BatchKeys(len(samples), config.batch_size, config.seed, start, end),
@@ -330,13 +420,22 @@ def train(config: TrainConfig) -> dict:
             "hardware": {"device": str(device), "platform": platform.platform(), "torch": torch.__version__},
         }
 
+    iteration_box = [start]
+
     def forward(batch, precision_context):
-        images_b1hw, coords_b3hw, valid_bhw = (t.to(device, non_blocking=True) for t in batch)
+        images_b1hw, coords_b3hw, valid_bhw, projection_b34 = (t.to(device, non_blocking=True) for t in batch)
         with precision_context:
             pred_b3hw = model(images_b1hw)
+        iteration, iteration_box[0] = iteration_box[0], iteration_box[0] + 1
+        if config.reprojection_from is not None and iteration >= config.reprojection_from:
+            if iteration == config.reprojection_from:
+                # The loss changes units (m -> px): Adam's moments start afresh, as DSAC*'s second stage does.
+                optimizer.state.clear()
+            loss, errors, _ = reprojection_loss(pred_b3hw, coords_b3hw, valid_bhw, projection_b34)
+            return loss, errors
         return coordinate_loss(pred_b3hw, coords_b3hw, valid_bhw)
 
-    return optimisation_loop(
+    summary = optimisation_loop(
         config,
         loader,
         forward,
@@ -349,3 +448,25 @@ def train(config: TrainConfig) -> dict:
         make_payload,
         "train",
     )
+    if config.bias_check:
+        summary["bias_check"] = training_bias_check(model, samples, device)
+        (out_dir / "bias_check.json").write_text(json.dumps(summary["bias_check"], indent=2) + "\n")
+    return summary
+
+
+def training_bias_check(model: AScoreNet, samples: list[FrameSample], device: torch.device) -> dict:
+    """bias.bias_check of the model (fp32, eval mode) on the unaugmented cached frames; the model is left in
+    training mode."""
+    from .bias import bias_check
+
+    model.eval()
+
+    def predict(image_hw: np.ndarray) -> np.ndarray:
+        image_b1hw = torch.from_numpy(image_hw.astype(np.float32) / 255.0 * 2.0 - 1.0)[None, None].to(device)
+        with torch.no_grad():
+            return model(image_b1hw)[0].float().cpu().numpy()
+
+    try:
+        return bias_check(predict, samples)
+    finally:
+        model.train()
