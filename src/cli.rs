@@ -2,6 +2,7 @@
 //! `ascore bench pnp`, `ascore bench inference`. Parses arguments,
 //! calls one library function per subcommand and turns its error into `error[code]: message` and an exit code.
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
@@ -181,7 +182,13 @@ fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_env("ASCORE_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     // A second initialisation (tests calling in) keeps the first subscriber.
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    // Colour only on a terminal: redirected to a file or a log collector, escape codes are noise (issue 20).
+    let ansi = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(ansi)
+        .try_init();
 }
 
 fn serve(config_file: Option<PathBuf>, flags: RawConfig) -> Result<(), crate::Error> {
@@ -333,15 +340,23 @@ fn evaluate(args: EvalArgs) -> Result<(), crate::Error> {
     let name = args.scene.file_stem().and_then(|s| s.to_str()).unwrap_or("scene").to_owned();
     eprintln!("{} frames ({layout} layout) of {}", frames.len(), args.dataset.display());
     let mut results = Vec::with_capacity(frames.len());
+    let progress_in_place = std::io::stderr().is_terminal();
     for (k, frame) in frames.iter().enumerate() {
         let result = evaluate_frame(&name, &model, frame, camera.as_ref(), &config.pipeline);
         if let Some(error) = &result.error {
             eprintln!("\nskipped {}: {error}", frame.name);
         }
         results.push(result);
-        eprint!("\reval: {}/{} frames", k + 1, frames.len());
+        // On a terminal one line rewritten in place; elsewhere (a log file) a line per tenth, no carriage returns.
+        if progress_in_place {
+            eprint!("\reval: {}/{} frames", k + 1, frames.len());
+        } else if (k + 1) * 10 / frames.len() != k * 10 / frames.len() {
+            eprintln!("eval: {}/{} frames", k + 1, frames.len());
+        }
     }
-    eprintln!();
+    if progress_in_place {
+        eprintln!();
+    }
     let summary = summarise(&results, thresholds);
     println!(
         "{:<9} {:>6} {:>9} {:>9} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8} {:>8}",

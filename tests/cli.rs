@@ -89,9 +89,16 @@ fn eval_writes_csv_and_json_and_counts_an_unreadable_frame() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "{stderr}");
     assert!(stderr.contains("skipped frame-000062: error[invalid_image]"), "{stderr}");
+    // Regression (issue 20): redirected, the progress was one line of carriage returns.
+    assert!(!stderr.contains('\r') && stderr.contains("eval: 3/3 frames\n"), "{stderr:?}");
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("JSON");
     assert_eq!(report["summary"]["frames"], 3);
+    // Regression (issue 20): its own report given to --compare is refused, not read as the trainer's.
+    let again =
+        ascore(&["eval", "--scene", path(&model), "--dataset", path(dir.path()), "--compare", path(&json)]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("not an `ascore-train evaluate --json` report"));
     assert_eq!(report["summary"]["unreadable"], 1);
     assert_eq!(report["comparison"]["frames"], 2, "the two readable frames the trainer report also has");
     assert_eq!(report["comparison"]["trainer"]["median_translation_cm"], 7.0);

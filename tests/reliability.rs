@@ -337,6 +337,8 @@ fn unsupported_method_was_answered_with_an_empty_body() {
     );
     let metrics = client.get(server.url("/metrics")).send().expect("GET").text().expect("text");
     assert!(metrics.contains("ascore_http_errors_total{code=\"method_not_allowed\"} 1"), "{metrics}");
+    // Regression (issue 20): the log kept ANSI colour codes when stderr was not a terminal (a pipe here).
+    assert!(server.log().contains("serving") && !server.log().contains('\u{1b}'), "{:?}", server.log());
 }
 
 /// Regression: a 1x1 image or a black 640x480 image was answered `localized: true` (28 and 48 inliers,

@@ -303,6 +303,15 @@ pub fn compare(
     let theirs = trainer["frames"]
         .as_array()
         .ok_or_else(|| Error::InvalidRequest("trainer report has no frames".into()))?;
+    // The trainer times each frame's inference and PnP; `ascore eval --json` has `ms` instead. Without the check
+    // our own report was read as the trainer's, with 0.0 ms rows and a ratio that meant nothing.
+    if let Some(frame) = theirs.iter().find(|f| !(f["inference_ms"].is_number() && f["pnp_ms"].is_number())) {
+        return Err(Error::InvalidRequest(format!(
+            "not an `ascore-train evaluate --json` report: frame {} has no inference_ms and pnp_ms (an `ascore \
+             eval --json` report cannot be compared with itself)",
+            frame["frame"].as_str().unwrap_or("?")
+        )));
+    }
     let by_name: std::collections::HashMap<&str, &serde_json::Value> =
         theirs.iter().filter_map(|f| f["frame"].as_str().map(|n| (n, f))).collect();
     let mut ours = Vec::new();
@@ -388,6 +397,21 @@ mod tests {
         assert_eq!(summarise(&mostly_lost, Thresholds::Strict).median_translation_cm, None);
         let inclusive = summarise(&results, Thresholds::Inclusive);
         assert!((inclusive.pct_5cm_5deg - 75.0).abs() < 1e-12, "exactly 5 cm counts when inclusive");
+    }
+
+    /// Regression (issue 20): `--compare` given `ascore eval`'s own JSON printed 0.0 ms rows and a ratio that
+    /// meant nothing; it is refused with a message naming the expected report.
+    #[test]
+    fn compare_refuses_a_report_that_is_not_the_trainers() {
+        let ours = serde_json::json!({"frames": [{"frame": "f", "localized": true, "translation_cm": 1.0, "ms": 40.0}]});
+        let error = compare(&[result(Some(1.0), Some(1.0))], &ours, Thresholds::Strict).expect_err("refused");
+        assert_eq!(error.code(), "invalid_request");
+        assert!(error.to_string().contains("ascore-train evaluate"), "{error}");
+        let trainer = serde_json::json!({"frames": [{"frame": "f", "localized": true, "translation_cm": 2.0,
+            "rotation_deg": 1.0, "inliers": 9, "inference_ms": 10.0, "pnp_ms": 2.0}]});
+        let comparison =
+            compare(&[result(Some(1.0), Some(1.0))], &trainer, Thresholds::Strict).expect("compared");
+        assert_eq!(comparison.trainer_median_ms, Some(12.0));
     }
 
     #[test]

@@ -47,7 +47,7 @@ impl ServerProcess {
             .arg(scenes)
             .env("ASCORE_ADMIN_TOKEN", ADMIN_TOKEN)
             .env("ASCORE_LOG", "info")
-            .env("NO_COLOR", "1")
+            .env_remove("NO_COLOR")
             .stderr(Stdio::piped());
         for (key, value) in env {
             command.env(key, value);
