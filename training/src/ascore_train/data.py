@@ -110,7 +110,18 @@ class Dataset:
     frames: list[Frame]
 
     def summary(self) -> dict:
-        return {"root": str(self.root), "layout": self.layout, "split": self.split, "frames": len(self.frames)}
+        """What a manifest, report or contract records of the dataset: its folder's name, never its path (a scene
+        file must not say where it was trained; issue 20)."""
+        return {"name": self.root.name, "layout": self.layout, "split": self.split, "frames": len(self.frames)}
+
+
+def portable_summary(summary: dict | None) -> dict | None:
+    """`summary` with an absolute `root` (caches written before issue 20) replaced by the folder's name."""
+    if not summary or "root" not in summary:
+        return summary
+    portable = {key: value for key, value in summary.items() if key != "root"}
+    portable["name"] = Path(summary["root"]).name
+    return portable
 
 
 def _read_matrix(path: Path, shape: tuple[int, int], what: str, shape_message: str) -> np.ndarray:

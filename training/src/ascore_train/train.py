@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader, Sampler
 from tqdm import tqdm
 
 from .augment import AugmentConfig, augment_sample
+from .data import portable_summary
 from .errors import CheckpointError
 from .model import AScoreNet, count_parameters, get_preset
 from .targets import FrameSample, load_cache
@@ -412,7 +413,7 @@ def train(config: TrainConfig) -> dict:
             "scene_centre_xyz_m": model.scene_centre_xyz_m.cpu().tolist(),
             "parameters": count_parameters(model),
             "training_data": {
-                "dataset": manifest["dataset"],
+                "dataset": portable_summary(manifest["dataset"]),
                 "frames": len(samples),
                 "valid_cell_fraction": manifest.get("valid_cell_fraction"),
             },

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from .data import portable_summary
 from .detector import DetectorConfig
 from .errors import CheckpointError
 from .model import count_parameters
@@ -201,7 +202,7 @@ def train_sparse(config: SparseTrainConfig) -> dict:
             "scene_centre_xyz_m": model.scene_centre_xyz_m.cpu().tolist(),
             "parameters": count_parameters(model),
             "training_data": {
-                "dataset": manifest.get("dataset"),
+                "dataset": portable_summary(manifest.get("dataset")),
                 "frames": len(samples),
                 "keypoints": keypoints_total,
                 "keypoints_with_point": points_total,
