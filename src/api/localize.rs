@@ -260,7 +260,10 @@ pub async fn localize(
     }
     // Bodies being received hold one of `max_body_reads` places (bounding the bytes buffered) for at most
     // `body_timeout`.
-    let body_place = state.body_reads.clone().try_acquire_owned().map_err(|_| count_error(overloaded()))?;
+    let Ok(body_place) = state.body_reads.clone().try_acquire_owned() else {
+        drain(request, state.config.max_image_bytes).await;
+        return Err(count_error(overloaded()));
+    };
     let body_timeout = state.config.transport.body_timeout;
     let parsed = tokio::time::timeout(body_timeout, read_query(&state, &headers, request))
         .await

@@ -157,11 +157,12 @@ pub async fn register(
     check_declared_length(&headers, limit_bytes)?;
     // One place per upload from before its body is read until its model is built: uploads are buffered whole
     // (up to 512 MiB) and building one takes a worker, so their number is bounded (`max_concurrent_uploads`).
-    let upload = state
-        .uploads
-        .clone()
-        .try_acquire_owned()
-        .map_err(|_| Error::Overloaded { retry_after_s: state.config.retry_after_s })?;
+    // Refused, the body is drained like every refusal before it is read (see `drain`), so that the client reads
+    // the 503 rather than a reset connection.
+    let Ok(upload) = state.uploads.clone().try_acquire_owned() else {
+        drain(request, state.config.max_image_bytes).await;
+        return Err(Problem(Error::Overloaded { retry_after_s: state.config.retry_after_s }));
+    };
     let timeout = state.config.transport.upload_timeout;
     let bytes = tokio::time::timeout(timeout, Bytes::from_request(request, &state))
         .await
