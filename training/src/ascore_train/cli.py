@@ -1,4 +1,4 @@
-"""The `ascore-train` command: prepare | train | export | evaluate | golden | triangulate.
+"""The `ascore-train` command: prepare | train | export | evaluate | recover | golden | triangulate.
 
 This module owns argument parsing and the error boundary: an `AscoreError` (bad input) is printed as one line
 "ascore-train: error: ..." on stderr with exit status 2, never as a traceback.
@@ -120,6 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
         "PnP position error in camera axes (run it on the mapping frames); warns when the scale is off by > 1 %%",
     )
 
+    recover = commands.add_parser(
+        "recover", help="dense: read a scene file's weights back into a checkpoint (to fine-tune it with --init-from)"
+    )
+    recover.add_argument("--model", required=True, help="a dense .onnx scene file written by ascore-train export")
+    recover.add_argument("--out", required=True, help="the checkpoint to write (e.g. run/checkpoint.pt)")
+
     golden = commands.add_parser("golden", help="write the golden input and output tensors for the server's tests")
     golden.add_argument("--model", required=True, help="an exported .onnx scene model")
     golden.add_argument("--image", required=True, help="a real frame")
@@ -179,6 +185,15 @@ def _run(args) -> int:
         print(json.dumps(report["summary"], indent=2))
         if args.bias_check:
             print(format_bias(report["bias_check"]["summary"]))
+        return 0
+    if args.command == "recover":
+        from .recover import checkpoint_from_onnx
+
+        result = checkpoint_from_onnx(args.model, args.out)
+        print(
+            f"{result['checkpoint']}: {result['preset']} at iteration {result['iteration']}, ONNX Runtime parity "
+            f"{result['max_difference_m']:.2e} m"
+        )
         return 0
     if args.command == "golden":
         from .golden import write_golden
