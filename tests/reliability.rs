@@ -160,12 +160,10 @@ fn png_of_40_megapixels_in_one_row_aborted_the_process() {
     let client = client();
     for width in [40_000_000u32, 400_000] {
         let bytes = png(width, 1, png::ColorType::Grayscale, &vec![0u8; width as usize], None);
-        server.reset_peak();
-        let before = server.rss_mib();
-        let (status, body) = localize(&client, &server, bytes.clone(), "image/png");
+        let ((status, body), growth) =
+            server.peak_growth_mib(|| localize(&client, &server, bytes.clone(), "image/png"));
         assert_eq!((status, body["code"].as_str()), (422, Some("unsupported_image_shape")), "{body}");
         assert!(server.alive(), "the server survived");
-        let growth = server.peak_rss_mib() - before;
         report(&format!("peak_rss_growth_mib.png_{width}x1_{}B", bytes.len()), format!("{growth:.1}"));
         assert!(growth < 32.0, "peak RSS grew {growth:.1} MiB");
     }
@@ -180,11 +178,9 @@ fn iccp_decompression_bomb_cost_500_mb_per_request() {
     let mut profile = b"bomb\0\0".to_vec(); // name, separator, compression method 0 (zlib)
     profile.extend(zlib_zeros(500 << 20));
     let bytes = png(640, 480, png::ColorType::Grayscale, &vec![128u8; 640 * 480], Some((b"iCCP", &profile)));
-    server.reset_peak();
-    let before = server.rss_mib();
-    let (status, body) = localize(&client(), &server, bytes.clone(), "image/png");
+    let ((status, body), growth) =
+        server.peak_growth_mib(|| localize(&client(), &server, bytes.clone(), "image/png"));
     assert_eq!(status, 200, "{body}");
-    let growth = server.peak_rss_mib() - before;
     report(&format!("peak_rss_growth_mib.iccp_bomb_500MB_in_{}B", bytes.len()), format!("{growth:.1}"));
     assert!(growth < 64.0, "peak RSS grew {growth:.1} MiB");
 }
@@ -453,37 +449,39 @@ fn overload_is_refused_with_503_and_bounded_memory() {
     );
     let jpeg = frame_jpeg(260);
     assert_eq!(localize(&client(), &server, jpeg.clone(), "image/jpeg").0, 200);
-    server.reset_peak();
-    let before = server.rss_mib();
     let url = server.url(&format!("/v1/scenes/{SCENE}/localize"));
-    let statuses: Vec<u16> = std::thread::scope(|scope| {
-        let workers: Vec<_> = (0..24)
-            .map(|_| {
-                let (url, jpeg) = (url.clone(), jpeg.clone());
-                scope.spawn(move || {
-                    let form = multipart::Form::new()
-                        .part(
-                            "image",
-                            multipart::Part::bytes(jpeg).file_name("f").mime_str("image/jpeg").expect("mime"),
-                        )
-                        .text("fx", "525")
-                        .text("fy", "525")
-                        .text("cx", "320")
-                        .text("cy", "240");
-                    let response = client().post(url).multipart(form).send().expect("POST");
-                    let status = response.status().as_u16();
-                    if status == 503 {
-                        assert!(response.headers().contains_key("retry-after"));
-                    }
-                    status
+    let (statuses, growth): (Vec<u16>, f64) = server.peak_growth_mib(|| {
+        std::thread::scope(|scope| {
+            let workers: Vec<_> = (0..24)
+                .map(|_| {
+                    let (url, jpeg) = (url.clone(), jpeg.clone());
+                    scope.spawn(move || {
+                        let form = multipart::Form::new()
+                            .part(
+                                "image",
+                                multipart::Part::bytes(jpeg)
+                                    .file_name("f")
+                                    .mime_str("image/jpeg")
+                                    .expect("mime"),
+                            )
+                            .text("fx", "525")
+                            .text("fy", "525")
+                            .text("cx", "320")
+                            .text("cy", "240");
+                        let response = client().post(url).multipart(form).send().expect("POST");
+                        let status = response.status().as_u16();
+                        if status == 503 {
+                            assert!(response.headers().contains_key("retry-after"));
+                        }
+                        status
+                    })
                 })
-            })
-            .collect();
-        workers.into_iter().map(|w| w.join().expect("client")).collect()
+                .collect();
+            workers.into_iter().map(|w| w.join().expect("client")).collect()
+        })
     });
     let (ok, refused) =
         (statuses.iter().filter(|&&s| s == 200).count(), statuses.iter().filter(|&&s| s == 503).count());
-    let growth = server.peak_rss_mib() - before;
     report("overload_24_concurrent.answered_200_503", format!("{ok}/{refused}"));
     report("overload_24_concurrent.peak_rss_growth_mib", format!("{growth:.1}"));
     assert_eq!(ok + refused, 24, "{statuses:?}");

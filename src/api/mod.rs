@@ -99,31 +99,30 @@ fn bearer(headers: &HeaderMap) -> Option<&str> {
     scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start_matches(' '))
 }
 
-/// Management routes need the admin token; with none configured, management is refused.
-pub(crate) fn require_admin(state: &AppState, headers: &HeaderMap) -> Result<(), Error> {
-    let expected = state.config.admin_token.as_deref().ok_or(Error::ManagementDisabled)?;
+/// The request carries `expected` as its bearer token.
+fn require_bearer(headers: &HeaderMap, expected: &str) -> Result<(), Error> {
     match bearer(headers) {
         Some(given) if tokens_equal(given, expected) => Ok(()),
         _ => Err(Error::Unauthorized),
     }
 }
 
+/// Management routes need the admin token; with none configured, management is refused.
+pub(crate) fn require_admin(state: &AppState, headers: &HeaderMap) -> Result<(), Error> {
+    require_bearer(headers, state.config.admin_token.as_deref().ok_or(Error::ManagementDisabled)?)
+}
+
 /// Query and read routes need the query token when one is configured.
 pub(crate) fn require_query(state: &AppState, headers: &HeaderMap) -> Result<(), Error> {
-    let Some(expected) = state.config.query_token.as_deref() else { return Ok(()) };
-    match bearer(headers) {
-        Some(given) if tokens_equal(given, expected) => Ok(()),
-        _ => Err(Error::Unauthorized),
-    }
+    state.config.query_token.as_deref().map_or(Ok(()), |expected| require_bearer(headers, expected))
 }
 
 /// `/metrics` needs the metrics token when one is configured, else the query token's rule: scene ids are in
 /// its labels, and they are no more public there than in `GET /v1/scenes`.
 pub(crate) fn require_metrics(state: &AppState, headers: &HeaderMap) -> Result<(), Error> {
-    let Some(expected) = state.config.metrics_token.as_deref() else { return require_query(state, headers) };
-    match bearer(headers) {
-        Some(given) if tokens_equal(given, expected) => Ok(()),
-        _ => Err(Error::Unauthorized),
+    match state.config.metrics_token.as_deref() {
+        Some(expected) => require_bearer(headers, expected),
+        None => require_query(state, headers),
     }
 }
 

@@ -18,7 +18,6 @@ use axum::extract::ConnectInfo;
 use hyper::body::Incoming;
 use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::server::graceful::GracefulShutdown;
-use tokio::sync::Semaphore;
 use tower::Service;
 
 use crate::config::TransportLimits;
@@ -73,11 +72,10 @@ pub(crate) async fn serve_connections(
 ) -> usize {
     let mut builder = hyper::server::conn::http1::Builder::new();
     builder.timer(TokioTimer::new()).header_read_timeout(limits.header_timeout);
-    let connections = Arc::new(Semaphore::new(limits.max_connections));
     let per_client = PerClient::default();
     let graceful = GracefulShutdown::new();
-    // The connection tasks, so that those still open when the drain ends are aborted (closing their sockets)
-    // rather than left running on the runtime.
+    // The connection tasks: their number (finished ones reaped) is the open connections, and those still open
+    // when the drain ends are aborted (closing their sockets) rather than left running on the runtime.
     let mut tasks = tokio::task::JoinSet::new();
     let mut shutdown = std::pin::pin!(shutdown);
     loop {
@@ -95,15 +93,15 @@ pub(crate) async fn serve_connections(
         };
         // Over a bound, the connection is closed at once: cheaper for the server than an answer, and a client
         // that opens that many connections is not waiting for one.
-        let Ok(connection_place) = connections.clone().try_acquire_owned() else {
+        while tasks.try_join_next().is_some() {}
+        if tasks.len() >= limits.max_connections {
             tracing::debug!(%remote, "connection refused: max_connections reached");
             continue;
-        };
+        }
         let Some(client_place) = per_client.try_take(remote.ip(), limits.max_connections_per_client) else {
             tracing::debug!(%remote, "connection refused: max_connections_per_client reached");
             continue;
         };
-        while tasks.try_join_next().is_some() {}
         let _ = socket.set_nodelay(true);
         let router = router.clone();
         let service = hyper::service::service_fn(move |mut request: hyper::Request<Incoming>| {
@@ -112,7 +110,7 @@ pub(crate) async fn serve_connections(
         });
         let connection = graceful.watch(builder.serve_connection(TokioIo::new(socket), service));
         tasks.spawn(async move {
-            let _places = (connection_place, client_place);
+            let _place = client_place;
             if let Err(error) = connection.await {
                 tracing::debug!(%remote, %error, "connection ended with an error");
             }

@@ -112,6 +112,15 @@ impl ServerProcess {
         std::fs::write(format!("/proc/{}/clear_refs", self.child.id()), "5").expect("reset VmHWM");
     }
 
+    /// Runs `work` and returns its result with how far the peak resident memory rose above the memory before
+    /// it, in MiB.
+    pub fn peak_growth_mib<T>(&self, work: impl FnOnce() -> T) -> (T, f64) {
+        self.reset_peak();
+        let before = self.rss_mib();
+        let result = work();
+        (result, self.peak_rss_mib() - before)
+    }
+
     /// Whether the process is still running.
     pub fn alive(&mut self) -> bool {
         self.child.try_wait().expect("try_wait").is_none()
