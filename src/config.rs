@@ -14,10 +14,11 @@ use crate::geometry::AbsolutePoseOptions;
 use crate::localize::{ConfidenceModel, PipelineConfig};
 use crate::model::{BackendKind, BackendOptions, Device};
 
-/// Logistic confidence fitted by `benches/fit_confidence.py` on `ascore eval` of the bundled demo scene over
-/// every other of its 200 held-out RedKitchen frames, checked on the other half (README, "Confidence").
+/// Logistic confidence fitted by `benches/fit_confidence.py` on `ascore eval` (with `min_confidence` 0, so that
+/// every pose RANSAC finds is scored) of the bundled demo scene over every other of its 200 held-out RedKitchen
+/// frames, checked on the other half (README, "Confidence"; refitted for the unbiased demo of issue 21).
 pub const DEFAULT_CONFIDENCE: ConfidenceModel =
-    ConfidenceModel { intercept: -6.2713, per_log_inlier: 0.6849, per_inlier_ratio: 0.5534 };
+    ConfidenceModel { intercept: -7.0229, per_log_inlier: 0.4614, per_inlier_ratio: 5.8797 };
 
 /// One layer of settings; every field optional. Also the schema of the TOML file.
 #[derive(Debug, Default, Clone, Deserialize)]
@@ -263,10 +264,10 @@ impl Default for TransportLimits {
     }
 }
 
-/// Dense scenes' poses below this confidence are not answered as localized. On the bundled demo, blank, noise
-/// and 1x1 images got poses of confidence 0.020-0.028 and the 12 frames of another scene (7-Scenes Stairs) at
-/// most 0.032; 6 of its 200 held-out RedKitchen frames are below 0.04, none of them within 10 cm / 5 deg
-/// (RELIABILITY.md).
+/// Dense scenes' poses below this confidence are not answered as localized. On the bundled demo (issue 21's, with
+/// [`DEFAULT_CONFIDENCE`]), blank, noise and 1x1 images got poses of confidence 0.009-0.011 and the 12 frames of
+/// another scene (7-Scenes Stairs) at most 0.015; 15 of its 200 held-out RedKitchen frames are below 0.04, none of
+/// them within 10 cm / 5 deg, and the held-out poses within 10 cm / 5 deg got at least 0.18 (RELIABILITY.md).
 pub const DEFAULT_MIN_CONFIDENCE: f64 = 0.04;
 
 fn token(value: Option<String>, name: &str) -> Result<Option<String>, Error> {

@@ -1,5 +1,6 @@
 """Training on real frames: the loss falls in a short run; a resumed run equals an uninterrupted one."""
 
+import hashlib
 import json
 
 import numpy as np
@@ -8,7 +9,14 @@ import torch
 
 from ascore_train.data import open_dataset, select_frames
 from ascore_train.targets import load_cache, prepare_cache
-from ascore_train.train import TrainConfig, coordinate_loss, load_checkpoint, reprojection_loss, train
+from ascore_train.train import (
+    TrainConfig,
+    config_summary,
+    coordinate_loss,
+    load_checkpoint,
+    reprojection_loss,
+    train,
+)
 
 HEIGHT, WIDTH = 48, 64
 
@@ -162,3 +170,40 @@ def test_augment_probability_leaves_a_share_of_samples_as_they_are(cache):
             assert all(torch.equal(a, b) for a, b in zip(warped, always[key], strict=True))
         same_as_plain.append(is_plain)
     assert 10 <= sum(same_as_plain) <= 30
+
+
+def test_a_fine_tune_of_a_scene_file_records_what_it_started_from(cache, tmp_path):
+    """Regression (issue 21): a fine-tune's contract said only its own iterations and settings, so the demo fine-tuned
+    from the shipped file would have read as a 2000-iteration model. It now names the run it continues (file name,
+    not path), that run's iterations and settings, and the iterations in all."""
+    from ascore_train.cli import main
+    from ascore_train.contract import read_contract
+
+    from .test_portable_contracts import looks_like_a_path_of_this_machine, strings
+
+    common = dict(cache=str(cache), preset="cpu-small", batch_size=2, workers=0, progress=False, precision="fp32")
+    common["bias_check"] = False
+    train(TrainConfig(out_dir=str(tmp_path / "a"), iterations=3, checkpoint_every=0, **common))
+    scene = tmp_path / "scene.onnx"
+    assert main(["export", "--checkpoint", str(tmp_path / "a" / "checkpoint.pt"), "--out", str(scene)]) == 0
+    recovered = tmp_path / "recovered" / "checkpoint.pt"
+    assert main(["recover", "--model", str(scene), "--out", str(recovered)]) == 0
+    fine_tune = dict(lr=3e-5, augment_probability=0.0, init_from=str(recovered), checkpoint_every=0, **common)
+    train(TrainConfig(out_dir=str(tmp_path / "b"), iterations=4, stop_at=2, **fine_tune))
+    train(TrainConfig(out_dir=str(tmp_path / "b"), iterations=4, resume=True, **fine_tune))  # kept on resume
+    out = tmp_path / "fine-tuned.onnx"
+    assert main(["export", "--checkpoint", str(tmp_path / "b" / "checkpoint.pt"), "--out", str(out)]) == 0
+    training = read_contract(out)["training"]
+    assert training["iterations"] == 4 and training["total_iterations"] == 7
+    assert training["config"]["lr"] == 3e-5 and training["config"]["augment_probability"] == 0.0
+    source = training["init_from"]
+    assert source["checkpoint"] == "checkpoint.pt" and source["recovered_from"] == "scene.onnx"
+    assert source["recovered_from_sha256"] == hashlib.sha256(scene.read_bytes()).hexdigest()
+    assert source["iterations"] == 3 and source["init_from"] is None
+    assert source["config"]["lr"] == 1e-4 and source["config"]["augment_probability"] == 0.5
+    assert source["training_data"]["dataset"]["name"] == "7scenes-redkitchen"
+    assert [s for s in strings(training) if looks_like_a_path_of_this_machine(s)] == []
+    # A run from scratch has neither field; a checkpoint from before --augment-probability warped every sample.
+    assert "init_from" not in read_contract(scene)["training"]
+    assert config_summary({"augment": True, "lr": 1e-4})["augment_probability"] == 1.0
+    assert config_summary({"augment": False})["augment_probability"] == 0.0

@@ -235,7 +235,7 @@ def _triangulate(args) -> int:
 def _export(args) -> int:
     from .export import check_parity, export_onnx, image_tensor
     from .targets import load_cache
-    from .train import load_checkpoint, model_from_checkpoint
+    from .train import load_checkpoint, model_from_checkpoint, training_summary
 
     payload = load_checkpoint(args.checkpoint)
     if payload.get("mode") == "sparse":
@@ -244,15 +244,7 @@ def _export(args) -> int:
     height = args.height or payload["resolution"][0]
     width = args.width or payload["resolution"][1]
     accuracy = _read_accuracy(args)
-    training = {
-        **payload["training_data"],
-        "iterations": payload["iteration"],
-        "resolution": payload["resolution"],
-        "last_loss_m": payload.get("last_loss_m"),
-        "hardware": payload.get("hardware"),
-        "config": {k: payload["config"][k] for k in ("batch_size", "lr", "schedule", "seed", "augment", "precision")},
-    }
-    contract = export_onnx(model, args.out, height, width, training=training, accuracy=accuracy)
+    contract = export_onnx(model, args.out, height, width, training=training_summary(payload), accuracy=accuracy)
     # Parity on a real training frame when the cache is still there and has the export size, else on zeros.
     import torch
 

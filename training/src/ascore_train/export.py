@@ -10,7 +10,8 @@ contract is JSON under metadata_props key "ascore.contract" (format "ascore-scen
 - scene_offset [x, y, z] with scene_offset_applied "in_graph": the offset (the training scene centre) is already
   added inside the graph, so outputs are in the dataset's frame and poses solved from them are too; a server
   must NOT add it again (it is recorded for information and for models that might carry it outside);
-- architecture (preset, sizes, parameter count), training (data summary, iterations, hardware), accuracy (the
+- architecture (preset, sizes, parameter count), training (data summary, iterations, hardware, settings, and for a
+  fine-tune `init_from`, the run it started from, and `total_iterations`: `train.training_summary`), accuracy (the
   `evaluate` summary when known, else null).
 
 The contract is read and written through `contract` (no torch needed there). The exported graph uses the

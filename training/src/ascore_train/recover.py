@@ -8,6 +8,7 @@ Runtime on the file itself before anything is written.
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +20,8 @@ from .export import check_parity, image_tensor
 from .model import AScoreNet, count_parameters
 from .train import CHECKPOINT_VERSION, save_checkpoint
 
-# Keys of the contract's `training` section that describe the run rather than its data (export.py writes them).
-RUN_KEYS = ("iterations", "resolution", "last_loss_m", "hardware", "config")
+# Keys of the contract's `training` section that describe the run rather than its data (`train.training_summary`).
+RUN_KEYS = ("iterations", "resolution", "last_loss_m", "hardware", "config", "init_from", "total_iterations")
 
 
 def checkpoint_from_onnx(model_path: str | Path, out_path: str | Path, tolerance_m: float = 1e-4) -> dict:
@@ -72,7 +73,9 @@ def checkpoint_from_onnx(model_path: str | Path, out_path: str | Path, tolerance
         "training_data": {k: v for k, v in training.items() if k not in RUN_KEYS},
         "last_loss_m": training.get("last_loss_m"),
         "hardware": training.get("hardware"),
+        "init_from": training.get("init_from"),
         "recovered_from": model_path.name,
+        "recovered_from_sha256": hashlib.sha256(model_path.read_bytes()).hexdigest(),
     }
     out_path.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(out_path, payload)

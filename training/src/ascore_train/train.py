@@ -17,7 +17,8 @@ of unwarped queries toward the image centre, so PnP puts the camera too far back
 reprojection phase (`reprojection_from`, off by default) trains from that iteration on the reprojection error under
 the frame's true pose and (augmented) intrinsics, with DSAC*'s validity rules (`reprojection_loss`); it was measured
 and did not remove that bias. `init_from` starts a run from another checkpoint's weights with a fresh optimiser
-(fine-tuning). At the end of every run the model is checked on its unaugmented training frames (`bias.bias_check`).
+(fine-tuning); the checkpoint, and the contract exported from it, record what it started from (`init_record`). At
+the end of every run the model is checked on its unaugmented training frames (`bias.bias_check`).
 """
 
 from __future__ import annotations
@@ -270,6 +271,59 @@ def model_from_checkpoint(payload: dict) -> AScoreNet:
     return model
 
 
+# The settings of a run that its summaries (the contract's `training`, a fine-tune's `init_from`) record.
+SUMMARY_CONFIG_KEYS = ("batch_size", "lr", "schedule", "seed", "augment", "augment_probability", "precision")
+
+
+def config_summary(config: dict) -> dict:
+    """The recorded settings of a run from its checkpoint's config. A checkpoint without `augment_probability`
+    predates the option, when augmentation warped every sample (1.0); `reprojection_from` is recorded when set."""
+    summary = {k: config.get(k) for k in SUMMARY_CONFIG_KEYS}
+    if "augment_probability" not in config:
+        summary["augment_probability"] = 1.0 if config.get("augment") else 0.0
+    if config.get("reprojection_from") is not None:
+        summary["reprojection_from"] = config["reprojection_from"]
+    return summary
+
+
+def init_record(source: dict, path: str | Path) -> dict:
+    """What a fine-tune records of the checkpoint it started from (`init_from`): the file's name (not its path, so
+    that a contract stays portable), the scene file it was recovered from if any, its run's iterations, settings and
+    data, and, recursively, what that run started from."""
+    record = {
+        "checkpoint": Path(path).name,
+        "iterations": int(source["iteration"]),
+        "config": config_summary(source.get("config") or {}),
+        "training_data": source.get("training_data"),
+        "init_from": source.get("init_from"),
+    }
+    if source.get("recovered_from"):
+        record["recovered_from"] = source["recovered_from"]
+        record["recovered_from_sha256"] = source.get("recovered_from_sha256")
+    return record
+
+
+def training_summary(payload: dict) -> dict:
+    """The contract's `training` section for a dense checkpoint: its data, iterations (this run's), resolution,
+    last loss, hardware and settings, and for a fine-tune `init_from` (the runs it continues, `init_record`) and
+    `total_iterations` (this run's and theirs)."""
+    summary = {
+        **payload["training_data"],
+        "iterations": payload["iteration"],
+        "resolution": payload["resolution"],
+        "last_loss_m": payload.get("last_loss_m"),
+        "hardware": payload.get("hardware"),
+        "config": config_summary(payload["config"]),
+    }
+    if payload.get("init_from"):
+        summary["init_from"] = payload["init_from"]
+        total, record = int(payload["iteration"]), payload["init_from"]
+        while record:
+            total, record = total + int(record["iterations"]), record.get("init_from")
+        summary["total_iterations"] = total
+    return summary
+
+
 def prepare_optimisation(
     model: torch.nn.Module, device: torch.device, lr: float, needs_scaler: bool, payload: dict | None
 ) -> tuple[torch.optim.Optimizer, torch.amp.GradScaler | None]:
@@ -367,6 +421,7 @@ def train(config: TrainConfig) -> dict:
     start = 0
     ckpt_file = checkpoint_path(out_dir)
     payload = load_checkpoint(ckpt_file) if config.resume and ckpt_file.exists() else None
+    initialised_from = payload.get("init_from") if payload is not None else None
     if payload is not None:
         if payload["preset"] != config.preset or payload["resolution"] != [manifest["height"], manifest["width"]]:
             raise CheckpointError(
@@ -380,6 +435,7 @@ def train(config: TrainConfig) -> dict:
         if source.get("mode") == "sparse" or source["preset"] != config.preset:
             raise CheckpointError(f"{config.init_from}: preset {source['preset']} cannot start a {config.preset} run")
         model.load_state_dict(source["model"])  # its scene centre too: the weights regress relative to it
+        initialised_from = init_record(source, config.init_from)
     else:
         centre = scene_centre_xyz_m(samples)
         model.scene_centre_xyz_m.copy_(torch.from_numpy(centre).float())
@@ -419,6 +475,7 @@ def train(config: TrainConfig) -> dict:
             },
             "last_loss_m": last_loss,
             "hardware": {"device": str(device), "platform": platform.platform(), "torch": torch.__version__},
+            "init_from": initialised_from,
         }
 
     iteration_box = [start]
