@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use reqwest::blocking::{Client, multipart};
 use serde_json::Value;
-use support::{ServerProcess, demo_model, frame_jpeg, manifest_dir};
+use support::{ServerProcess, demo_model, frame_jpeg, kinect_form, manifest_dir};
 
 const SCENE: &str = "redkitchen";
 
@@ -456,19 +456,7 @@ fn overload_is_refused_with_503_and_bounded_memory() {
                 .map(|_| {
                     let (url, jpeg) = (url.clone(), jpeg.clone());
                     scope.spawn(move || {
-                        let form = multipart::Form::new()
-                            .part(
-                                "image",
-                                multipart::Part::bytes(jpeg)
-                                    .file_name("f")
-                                    .mime_str("image/jpeg")
-                                    .expect("mime"),
-                            )
-                            .text("fx", "525")
-                            .text("fy", "525")
-                            .text("cx", "320")
-                            .text("cy", "240");
-                        let response = client().post(url).multipart(form).send().expect("POST");
+                        let response = client().post(url).multipart(kinect_form(jpeg)).send().expect("POST");
                         let status = response.status().as_u16();
                         if status == 503 {
                             assert!(response.headers().contains_key("retry-after"));

@@ -39,6 +39,20 @@ echo "== ruff"
 echo "== pytest (training)"
 "$venv/bin/python" -m pytest -q training/tests
 
+echo "== lookup scene for the Rust tests (ascore-train map --method lookup, issue 22)"
+# Built from the shared frames and encoder on every run (about a minute): the encoder's weights are not
+# committed, so neither is a scene that embeds them. tests/lookup_scene.rs reads both files.
+lookup_dir="$CARGO_TARGET_DIR/ascore-test-scenes"
+mkdir -p "$lookup_dir"
+export ASCORE_LOOKUP_SCENE="$lookup_dir/redkitchen-lookup.onnx"
+export ASCORE_LOOKUP_TRAINER_EVAL="$lookup_dir/redkitchen-lookup.trainer-eval.json"
+"$venv/bin/ascore-train" map --method lookup --dataset ../shared/data/7scenes-redkitchen --split all \
+  --frames 0-59,200-259,400-459,600-659,800-859 --encoder ../shared/pretrained/alike/alike-n.pth \
+  --out "$ASCORE_LOOKUP_SCENE" --threads 2
+"$venv/bin/ascore-train" evaluate --model "$ASCORE_LOOKUP_SCENE" --dataset ../shared/data/7scenes-redkitchen \
+  --split all --frames 60-67,260-267,460-467,660-667,860-867 --json "$ASCORE_LOOKUP_TRAINER_EVAL" --threads 2 \
+  >/dev/null
+
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy"

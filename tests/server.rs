@@ -18,7 +18,7 @@ use serde_json::Value;
 
 mod support;
 
-use support::{ADMIN_TOKEN, ServerProcess, demo_model, manifest_dir};
+use support::{ADMIN_TOKEN, ServerProcess, demo_model, json_f64s, kinect_form, manifest_dir};
 
 const DEMO_SCENE: &str = "redkitchen";
 
@@ -117,18 +117,6 @@ fn register(client: &Client, server: &Server, scene: &str, bytes: Vec<u8>) -> re
         .expect("PUT")
 }
 
-fn kinect_form(image: Vec<u8>) -> multipart::Form {
-    multipart::Form::new()
-        .part(
-            "image",
-            multipart::Part::bytes(image).file_name("frame.jpg").mime_str("image/jpeg").expect("mime"),
-        )
-        .text("fx", "525")
-        .text("fy", "525")
-        .text("cx", "320")
-        .text("cy", "240")
-}
-
 fn localize(client: &Client, server: &Server, scene: &str, image: Vec<u8>) -> reqwest::blocking::Response {
     client
         .post(server.url(&format!("/v1/scenes/{scene}/localize")))
@@ -138,18 +126,8 @@ fn localize(client: &Client, server: &Server, scene: &str, image: Vec<u8>) -> re
 }
 
 fn pose_from_json(pose: &Value) -> (Matrix3<f64>, Vector3<f64>) {
-    let q: Vec<f64> = pose["rotation_wxyz"]
-        .as_array()
-        .expect("rotation")
-        .iter()
-        .map(|v| v.as_f64().expect("f64"))
-        .collect();
-    let t: Vec<f64> = pose["translation"]
-        .as_array()
-        .expect("translation")
-        .iter()
-        .map(|v| v.as_f64().expect("f64"))
-        .collect();
+    let q = json_f64s(&pose["rotation_wxyz"], "rotation");
+    let t = json_f64s(&pose["translation"], "translation");
     let rotation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
     (rotation.to_rotation_matrix().into_inner(), Vector3::new(t[0], t[1], t[2]))
 }
@@ -214,12 +192,7 @@ fn demo_scene_uploaded_over_http_localizes_held_out_frames_at_its_documented_acc
             let (cm, deg) = pose_error(&answer, &world_from_camera_gt);
             // The two directions are each other's inverse, and the centre is world_from_camera's translation.
             let (r_cw, t_cw) = pose_from_json(&answer["camera_from_world"]);
-            let centre: Vec<f64> = answer["camera_center"]
-                .as_array()
-                .expect("centre")
-                .iter()
-                .map(|v| v.as_f64().expect("f64"))
-                .collect();
+            let centre = json_f64s(&answer["camera_center"], "camera_center");
             assert!(
                 (-(r_cw.transpose() * t_cw) - Vector3::new(centre[0], centre[1], centre[2])).norm() < 1e-9
             );

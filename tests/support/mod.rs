@@ -30,6 +30,27 @@ pub fn frame_jpeg(index: usize) -> Vec<u8> {
     std::fs::read(path).expect("shared RedKitchen frame")
 }
 
+/// The numbers of a JSON array (an answer's pose, centre or coordinates); panics naming `what` otherwise.
+pub fn json_f64s(value: &serde_json::Value, what: &str) -> Vec<f64> {
+    let values = value.as_array().unwrap_or_else(|| panic!("{what}: not an array: {value}"));
+    values.iter().map(|v| v.as_f64().unwrap_or_else(|| panic!("{what}: not a number: {v}"))).collect()
+}
+
+/// A localize form for a 7-Scenes colour frame: the JPEG and the Kinect colour intrinsics (f = 525, centre
+/// 320, 240).
+pub fn kinect_form(jpeg: Vec<u8>) -> reqwest::blocking::multipart::Form {
+    use reqwest::blocking::multipart;
+    multipart::Form::new()
+        .part(
+            "image",
+            multipart::Part::bytes(jpeg).file_name("frame.jpg").mime_str("image/jpeg").expect("mime"),
+        )
+        .text("fx", "525")
+        .text("fy", "525")
+        .text("cx", "320")
+        .text("cy", "240")
+}
+
 /// The `ascore` binary as a child process, its address read from its log; SIGKILLed on drop if still running.
 pub struct ServerProcess {
     child: Child,

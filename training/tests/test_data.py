@@ -41,6 +41,9 @@ def test_flat_layout(redkitchen):
     assert [f.index for f in chosen.frames] == [*range(10), 200]
     with pytest.raises(DatasetError, match="not in"):
         select_frames(dataset, "frame-000150")
+    # Regression: a list longer than a file name may be (every 2nd of 300 frames) was taken for a path.
+    every_second = ",".join(str(i) for i in range(0, 900, 2))
+    assert len(select_frames(dataset, every_second).frames) == 250
 
 
 def test_dsacstar_layout(tmp_path, redkitchen):

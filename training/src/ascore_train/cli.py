@@ -1,4 +1,4 @@
-"""The `ascore-train` command: prepare | train | export | evaluate | recover | golden | triangulate.
+"""The `ascore-train` command: prepare | train | export | evaluate | recover | golden | triangulate | map.
 
 This module owns argument parsing and the error boundary: an `AscoreError` (bad input) is printed as one line
 "ascore-train: error: ..." on stderr with exit status 2, never as a traceback.
@@ -13,6 +13,9 @@ Typical run (RedKitchen frames, a held-out block):
 Sparse mode: `train --cache <cache>/sparse-<H>x<W>` (a triangulated cache) trains the sparse model (preset
 cpu-small-sparse unless --preset); `export` writes a sparse checkpoint to the one sparse ONNX file; `evaluate`
 localizes with a sparse file at the keypoints (threshold 12 * W / 640 px unless --threshold-px).
+
+Lookup scenes (no training): `map --method lookup --dataset ... --frames ... --encoder alike-n.pth --out scene.onnx`
+encodes the frames with a frozen ALIKE encoder and writes one dense scene file holding the map.
 """
 
 from __future__ import annotations
@@ -153,6 +156,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-relative-sigma", type=float, help="largest 1-sigma position uncertainty of a point / its depth (0: off)"
     )
     triangulate.add_argument("--no-depth-check", action="store_true", help="ignore depth maps (RGB only)")
+
+    from .lookup.export import LookupSettings
+
+    defaults = LookupSettings()
+    mapping = commands.add_parser("map", help="build a lookup scene from RGB-D frames with poses (no training)")
+    mapping.add_argument("--method", required=True, choices=["lookup"], help="lookup: frozen encoder + map")
+    _add_dataset_args(mapping, "train")
+    mapping.add_argument("--encoder", required=True, help="an ALIKE state dict (.pth) with its LICENSE beside it")
+    mapping.add_argument("--out", required=True, help="the .onnx scene file to write")
+    mapping.add_argument("--height", type=int, default=defaults.height)
+    mapping.add_argument("--width", type=int, default=defaults.width)
+    mapping.add_argument(
+        "--retrieve-frames", type=int, default=defaults.retrieve_frames, help="mapping frames searched per query"
+    )
+    mapping.add_argument(
+        "--descriptor-dim", type=int, default=defaults.descriptor_dim, help="PCA dimensions of the map descriptors"
+    )
+    mapping.add_argument("--temperature", type=float, default=defaults.temperature, help="softmax temperature")
+    mapping.add_argument("--max-file-mb", type=float, default=defaults.max_file_mb, help="refuse larger maps")
+    mapping.add_argument("--threads", type=int, help="torch intra-op threads")
     return parser
 
 
@@ -202,7 +225,48 @@ def _run(args) -> int:
         return 0
     if args.command == "triangulate":
         return _triangulate(args)
+    if args.command == "map":
+        return _map(args)
     raise AssertionError(args.command)
+
+
+def _lines(items: list, what: str):
+    """Progress for a log (stderr not a terminal): one line at every tenth of `items`, as `ascore eval` does."""
+    step = max(1, len(items) // 10)
+    for done, item in enumerate(items, start=1):
+        yield item
+        if done % step == 0 or done == len(items):
+            print(f"{what}: {done}/{len(items)} frames", file=sys.stderr, flush=True)
+
+
+def _map(args) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from .lookup.export import LookupSettings, map_lookup_scene
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    settings = LookupSettings(
+        args.height, args.width, args.retrieve_frames, args.descriptor_dim, args.temperature, args.max_file_mb
+    )
+    dataset = _open(args)
+    contract = map_lookup_scene(
+        dataset,
+        args.encoder,
+        args.out,
+        settings,
+        progress=lambda frames: (
+            tqdm(frames, desc="map", unit="frame") if sys.stderr.isatty() else _lines(frames, "map")
+        ),
+    )
+    size_mb = Path(args.out).stat().st_size / 1e6
+    mapped = contract["map"]
+    print(
+        f"{args.out}: {mapped['frames']} frames ({len(mapped['frames_skipped'])} skipped without depth), "
+        f"{mapped['valid_cells']} map cells, {size_mb:.1f} MB, mapped in {contract['training']['mapping_seconds']} s"
+    )
+    return 0
 
 
 def _triangulate(args) -> int:

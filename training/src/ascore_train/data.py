@@ -452,7 +452,11 @@ def select_frames(dataset: Dataset, spec: str | Path | None) -> Dataset:
     if spec is None:
         return dataset
     spec_path = Path(spec)
-    if spec_path.is_file():
+    try:
+        is_file = spec_path.is_file()
+    except OSError:  # a long list of numbers is not a valid file name (ENAMETOOLONG)
+        is_file = False
+    if is_file:
         tokens = [
             line.strip() for line in spec_path.read_text().splitlines() if line.strip() and not line.startswith("#")
         ]

@@ -37,12 +37,10 @@ OPSET = 17
 PARITY_TOLERANCE = 1e-4
 
 
-def build_contract(
-    model: AScoreNet, height: int, width: int, training: dict | None = None, accuracy: dict | None = None
-) -> dict:
-    contract = {
-        "format": CONTRACT_FORMAT,
-        "mode": "dense",
+def dense_io_contract(height: int, width: int) -> dict:
+    """The input, stride, cell centre and output fields of a dense scene, shared by regression and lookup scenes."""
+    stride = AScoreNet.stride
+    return {
         "input": {
             "name": INPUT_NAME,
             "height": height,
@@ -54,14 +52,24 @@ def build_contract(
             "resize": "PIL bilinear (antialiased triangle filter) to width x height; K scaled by width/W, height/H",
             "normalisation": "x/255*2-1",
         },
-        "stride": AScoreNet.stride,
+        "stride": stride,
         "cell_centre": "8j+4,8i+4",
         "output": {
             "name": OUTPUT_NAME,
-            "shape": [1, 3, height // AScoreNet.stride, width // AScoreNet.stride],
+            "shape": [1, 3, height // stride, width // stride],
             "units": "m",
             "frame": "world",
         },
+    }
+
+
+def build_contract(
+    model: AScoreNet, height: int, width: int, training: dict | None = None, accuracy: dict | None = None
+) -> dict:
+    contract = {
+        "format": CONTRACT_FORMAT,
+        "mode": "dense",
+        **dense_io_contract(height, width),
         "scene_offset": [float(x) for x in model.scene_centre_xyz_m.tolist()],
         "scene_offset_applied": "in_graph",
         "architecture": {
@@ -97,11 +105,14 @@ def export_graph(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     previous = {m: m.impl for m in model.modules() if isinstance(m, MultiHeadAttention)}
-    model.set_attention_impl("matmul")
+    for module in previous:
+        module.impl = "matmul"
     try:
         with torch.no_grad(), warnings.catch_warnings():
             # The legacy exporter is chosen on purpose (stack-notes: the dynamo one needs onnxscript).
             warnings.simplefilter("ignore", DeprecationWarning)
+            # Slices with a step (the lookup encoder's cell-centre pixels) are exported as Slice nodes, not folded.
+            warnings.filterwarnings("ignore", message="Constant folding - Only steps=1")
             torch.onnx.export(
                 graph,
                 inputs,

@@ -1,0 +1,175 @@
+"""`ascore-train map --method lookup`: frames with poses and depth -> one dense-contract scene file.
+
+The file is written only when everything checked out: the encoder loads, the map has frames with depth, the file
+fits `max_file_mb`, ONNX Runtime reproduces PyTorch's coordinates on a mapping frame. It is written to a
+temporary name beside the target and renamed, so a failure leaves nothing behind.
+
+Contract fields beyond the dense ones (export.py documents those): `method: "lookup"`, `architecture.encoder`
+(name, file name, sha256, licence name and its full text, which BSD-3-Clause asks to keep with binary copies),
+`architecture.lookup` (retrieval and neighbour settings, descriptor coding) and `map` (frames, cells, bytes).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..contract import CONTRACT_FORMAT, INPUT_NAME, OUTPUT_NAME, onnx_session
+from ..data import Dataset
+from ..errors import ExportError
+from ..export import dense_io_contract, export_graph
+from ..targets import prepare_frame
+from .build import LookupMap, MapError, build_map
+from .encoder import AlikeCells, EncoderError, load_alike
+from .graph import LookupGraph
+
+PARITY_TOLERANCE_M = 1e-3
+
+
+@dataclass
+class LookupSettings:
+    """What `map --method lookup` builds; defaults chosen from the RedKitchen measurements (training/README.md)."""
+
+    height: int = 240
+    width: int = 320
+    retrieve_frames: int = 8  # mapping frames searched per query (global-descriptor TopK)
+    descriptor_dim: int = 64  # PCA dimensions of the map descriptors
+    temperature: float = 0.02  # softmax temperature on cosine similarity
+    max_file_mb: float = 100.0
+
+
+def encoder_record(path: Path) -> dict:
+    """Name, file, sha256 and licence of an encoder file; its folder must hold the LICENSE that goes with it."""
+    licence = path.parent / "LICENSE"
+    if not licence.is_file():
+        raise EncoderError(
+            f"{path}: no LICENSE beside the encoder; a scene file that embeds it must carry its licence text"
+        )
+    text = licence.read_text(encoding="utf-8", errors="replace")
+    name = "BSD-3-Clause" if "Redistribution and use in source and binary forms" in text else "see licence_text"
+    return {
+        "name": f"ALIKE-{path.stem.split('-')[-1]}" if path.stem.startswith("alike-") else path.stem,
+        "family": "ALIKE (Zhao et al., IEEE TMM 2022), frozen",
+        "file": path.name,
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "licence": name,
+        "licence_text": text,
+    }
+
+
+def map_bytes(lookup_map: LookupMap) -> int:
+    """Bytes the map adds to the file: int8 descriptors, float32 coordinates and global descriptors."""
+    f, c, d = lookup_map.descriptors_fcd.shape
+    return f * c * d + f * c * 3 * 4 + f * d * 4 + lookup_map.projection_ed.size * 4
+
+
+def build_lookup_contract(
+    graph: LookupGraph, settings: LookupSettings, encoder: dict, lookup_map: LookupMap, training: dict
+) -> dict:
+    valid = lookup_map.valid_fc
+    centre = lookup_map.coords_fc3[valid].mean(axis=0)
+    contract = {
+        "format": CONTRACT_FORMAT,
+        "mode": "dense",
+        "method": "lookup",
+        **dense_io_contract(settings.height, settings.width),
+        # Map coordinates are stored in the world frame, so there is no offset to add; the centre of the map
+        # is recorded for information, as the regression scenes record theirs.
+        "scene_offset": [float(x) for x in centre],
+        "scene_offset_applied": "in_graph",
+        "architecture": {
+            "name": "A-SCoRe lookup (frozen encoder, nearest map cells)",
+            "encoder": encoder,
+            "lookup": {
+                "retrieve_frames": graph.retrieve_frames,
+                "temperature": graph.temperature,
+                "descriptor": "PCA projection of the encoder's descriptor, L2-normalised",
+                "global_descriptor": "L2-normalised mean of the frame's cell descriptors",
+                "descriptor_coding": "int8, round(127 d)",
+                "coordinate": "softmax(similarity / temperature)-weighted mean of each retrieved frame's best cell",
+            },
+            "parameters": int(sum(p.numel() for p in graph.encoder.parameters())),
+        },
+        "map": {
+            "frames": lookup_map.frames,
+            "cells_per_frame": lookup_map.cells,
+            "valid_cells": int(valid.sum()),
+            "descriptor_dim": int(lookup_map.descriptors_fcd.shape[2]),
+            "bytes": map_bytes(lookup_map),
+            "frames_skipped": lookup_map.skipped,
+        },
+        "training": training,
+        "accuracy": None,
+    }
+    return json.loads(json.dumps(contract))
+
+
+def _parity_max_abs_m(graph: LookupGraph, path: Path, image_b1hw: torch.Tensor) -> float:
+    with torch.no_grad():
+        expected = graph(image_b1hw).numpy()
+    (got,) = onnx_session(path, threads=1).run(None, {INPUT_NAME: image_b1hw.numpy()})
+    return float(np.abs(got - expected).max())
+
+
+def map_lookup_scene(
+    dataset: Dataset, encoder_path: str | Path, out: str | Path, settings: LookupSettings, progress=None
+) -> dict:
+    """Builds and writes the lookup scene; returns its contract. Raises EncoderError, MapError or ExportError
+    before anything is written."""
+    started = time.perf_counter()
+    encoder_path, out = Path(encoder_path), Path(out)
+    if settings.height % 8 or settings.width % 8 or settings.height <= 0 or settings.width <= 0:
+        raise ExportError(f"input size {settings.width}x{settings.height} must be positive multiples of 8")
+    if settings.retrieve_frames < 1 or settings.descriptor_dim < 1 or not settings.temperature > 0:
+        raise ExportError("retrieve_frames and descriptor_dim must be >= 1 and temperature > 0")
+    encoder = AlikeCells(load_alike(encoder_path), settings.height, settings.width)
+    record = encoder_record(encoder_path)
+    # The size limit can be checked before any frame is encoded: every frame holds the same number of cells.
+    cells = (settings.height // 8) * (settings.width // 8)
+    dims = min(settings.descriptor_dim, encoder.dim)
+    per_frame = cells * (dims + 12) + dims * 4
+    upper_bytes = len(dataset.frames) * per_frame
+    limit_bytes = settings.max_file_mb * 1e6
+    if upper_bytes > limit_bytes:
+        most = int(limit_bytes // per_frame)
+        raise MapError(
+            f"a map of {len(dataset.frames)} frames at {settings.width}x{settings.height} takes "
+            f"{upper_bytes / 1e6:.1f} MB, over the limit of {settings.max_file_mb:g} MB; use at most {most} frames "
+            "(for instance every second one) or raise --max-file-mb"
+        )
+    lookup_map = build_map(encoder, dataset, dims, progress)
+    graph = LookupGraph(encoder, lookup_map, settings.retrieve_frames, settings.temperature)
+    mapping_s = time.perf_counter() - started
+    training = {
+        "dataset": dataset.summary(),
+        "frames": lookup_map.frames,
+        "resolution": [settings.height, settings.width],
+        "valid_cell_fraction": float(lookup_map.valid_fc.mean()),
+        "mapping_seconds": round(mapping_s, 1),
+        "hardware": {"device": "cpu", "platform": platform.platform(), "torch": torch.__version__},
+    }
+    contract = build_lookup_contract(graph, settings, record, lookup_map, training)
+    sample = prepare_frame(next(f for f in dataset.frames if f.name == lookup_map.frame_names[0]), *graph.grid_px)
+    image_b1hw = torch.from_numpy(sample.image_hw.astype(np.float32) / 255.0 * 2.0 - 1.0)[None, None]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    try:
+        export_graph(graph, graph, (image_b1hw,), [INPUT_NAME], [OUTPUT_NAME], partial, contract)
+        parity_m = _parity_max_abs_m(graph, partial, image_b1hw)
+        if not parity_m <= PARITY_TOLERANCE_M:
+            raise ExportError(f"ONNX Runtime differs from PyTorch by {parity_m:.3g} m (tolerance {PARITY_TOLERANCE_M})")
+        size = partial.stat().st_size
+        if size > limit_bytes:
+            raise MapError(f"the scene file is {size / 1e6:.1f} MB, over the limit of {settings.max_file_mb:g} MB")
+        os.replace(partial, out)
+    finally:
+        partial.unlink(missing_ok=True)
+    return contract
