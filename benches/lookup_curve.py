@@ -4,8 +4,8 @@ For each setting it builds a lookup scene with `ascore-train map --method lookup
 held-out RedKitchen frames with `ascore-train evaluate` (ONNX Runtime + PoseLib, 10 px), and times one inference
 with `ascore bench inference` on tract and on the server's ONNX Runtime backend (one thread, a real held-out
 frame). Settings vary one thing at a time from the default (the 300 frames outside the held-out blocks, 8
-retrieved frames, 64 descriptor dimensions): map frames (every 2nd, every 4th, the regression demo's 200),
-retrieved frames (4, 16) and descriptor dimensions (32, 128).
+retrieved frames, 64 descriptor dimensions, 600 cells per frame): map frames (every 2nd, every 4th, the regression demo's 200),
+retrieved frames (4, 16), descriptor dimensions (32, 128) and map cells kept per frame (400, 800, all 1200).
 
     python benches/lookup_curve.py --ascore target/release/ascore --out target/bench/lookup [--only default,k4]
 
@@ -42,6 +42,9 @@ SETTINGS = {
     "k16": {"frames": frames(1), "retrieve": 16},
     "d32": {"frames": frames(1), "dims": 32},
     "d128": {"frames": frames(1), "dims": 128},
+    "c400": {"frames": frames(1), "cells": 400},
+    "c800": {"frames": frames(1), "cells": 800},
+    "c1200": {"frames": frames(1), "cells": 1200},
 }
 
 
@@ -74,7 +77,7 @@ def measure(name: str, setting: dict, ascore: str, out: Path, threads: int) -> d
     command = [train, "map", "--method", "lookup", "--dataset", str(DATASET), "--split", "all"]
     command += ["--frames", setting["frames"], "--encoder", str(ENCODER), "--out", str(scene)]
     command += ["--threads", str(threads), "--retrieve-frames", str(setting.get("retrieve", 8))]
-    command += ["--descriptor-dim", str(setting.get("dims", 64))]
+    command += ["--descriptor-dim", str(setting.get("dims", 64)), "--cells-per-frame", str(setting.get("cells", 600))]
     started = time.perf_counter()
     run(command)
     map_s = time.perf_counter() - started
@@ -89,6 +92,7 @@ def measure(name: str, setting: dict, ascore: str, out: Path, threads: int) -> d
         "map_frames": _map_frames(scene),
         "retrieve_frames": setting.get("retrieve", 8),
         "descriptor_dim": setting.get("dims", 64),
+        "cells_per_frame": setting.get("cells", 600),
         "file_mb": scene.stat().st_size / 1e6,
         "map_s": map_s,
         "median_cm": summary["median_translation_cm"],
@@ -116,13 +120,14 @@ def main() -> int:
         rows.append(measure(name, SETTINGS[name], args.ascore, out, args.threads))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     (out / "curve.json").write_text(json.dumps(rows, indent=1) + "\n")
-    header = "| setting | map frames | retrieved | dims | file MB | map s | median cm / deg | 5cm/5deg % "
+    header = "| setting | map frames | retrieved | dims | cells | file MB | map s | median cm / deg | 5cm/5deg % "
     header += "| 2cm/2deg % | 10cm/5deg % | tract ms | ORT ms |"
     print(header)
-    print("|" + "---|" * 12)
+    print("|" + "---|" * 13)
     for r in rows:
         print(
             f"| {r['setting']} | {r['map_frames']} | {r['retrieve_frames']} | {r['descriptor_dim']} "
+            f"| {r['cells_per_frame']} "
             f"| {r['file_mb']:.1f} | {r['map_s']:.0f} | {r['median_cm']:.2f} / {r['median_deg']:.2f} "
             f"| {r['pct_5cm_5deg']:.1f} | {r['pct_2cm_2deg']:.1f} | {r['pct_10cm_5deg']:.1f} "
             f"| {r['tract_ms']:.1f} | {r['ort_ms']:.1f} |"

@@ -13,7 +13,7 @@ from ascore_train.cli import main
 from ascore_train.contract import read_contract
 from ascore_train.data import open_dataset, select_frames
 from ascore_train.evaluate import evaluate
-from ascore_train.lookup.build import MapError, fit_projection
+from ascore_train.lookup.build import MapError, fit_projection, keep_cells
 from ascore_train.lookup.encoder import AlikeCells, EncoderError, bilinear_rows, load_alike
 from ascore_train.lookup.export import LookupSettings, map_lookup_scene
 from ascore_train.lookup.graph import quantise_descriptors
@@ -99,6 +99,15 @@ def test_projection_and_quantisation():
     assert codes.dtype == np.int8 and codes.tolist() == [[127, -127, 64, 0]]
 
 
+def test_kept_cells_are_valid_first_and_spread_over_the_frame():
+    valid = np.zeros(20, dtype=bool)
+    valid[[1, 3, 5, 7, 9, 11, 13, 15]] = True
+    spread = keep_cells(valid, 4)
+    assert spread.tolist() == [1, 5, 11, 15]  # evenly over the valid ones, both ends kept
+    padded = keep_cells(valid, 10)
+    assert valid[padded[:8]].all() and not valid[padded[8:]].any() and len(set(padded.tolist())) == 10
+
+
 @pytest.fixture(scope="module")
 def small_scene(redkitchen, tmp_path_factory):
     """A lookup scene of 12 RedKitchen frames at 120x160 (seconds to build)."""
@@ -158,8 +167,8 @@ def test_frames_without_depth_are_refused_and_nothing_is_written(tmp_path):
 
 def test_a_map_over_the_size_limit_is_refused_before_encoding(redkitchen, tmp_path):
     dataset = select_frames(open_dataset(redkitchen), "0-99")
-    settings = LookupSettings(max_file_mb=5.0)
-    with pytest.raises(MapError, match=r"100 frames at 320x240 takes 9\.\d MB, over the limit of 5 MB; use at most 54"):
+    settings = LookupSettings(max_file_mb=3.0)
+    with pytest.raises(MapError, match=r"100 frames at 320x240 takes 4\.6 MB, over the limit of 3 MB; use at most 65"):
         map_lookup_scene(dataset, ALIKE / "alike-n.pth", tmp_path / "s.onnx", settings)
     _assert_nothing_written(tmp_path)
 

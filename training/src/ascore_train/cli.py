@@ -173,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     mapping.add_argument(
         "--descriptor-dim", type=int, default=defaults.descriptor_dim, help="PCA dimensions of the map descriptors"
     )
+    mapping.add_argument(
+        "--cells-per-frame", type=int, default=defaults.cells_per_frame, help="map entries kept per frame"
+    )
     mapping.add_argument("--temperature", type=float, default=defaults.temperature, help="softmax temperature")
     mapping.add_argument("--max-file-mb", type=float, default=defaults.max_file_mb, help="refuse larger maps")
     mapping.add_argument("--threads", type=int, help="torch intra-op threads")
@@ -248,7 +251,13 @@ def _map(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     settings = LookupSettings(
-        args.height, args.width, args.retrieve_frames, args.descriptor_dim, args.temperature, args.max_file_mb
+        height=args.height,
+        width=args.width,
+        retrieve_frames=args.retrieve_frames,
+        descriptor_dim=args.descriptor_dim,
+        cells_per_frame=args.cells_per_frame,
+        temperature=args.temperature,
+        max_file_mb=args.max_file_mb,
     )
     dataset = _open(args)
     contract = map_lookup_scene(

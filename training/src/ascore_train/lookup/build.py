@@ -6,6 +6,8 @@ back-projected at the cell centres, world frame, metres). Cells without a target
 every frame holds the same number of cells and a graph can gather whole frames, with a zero descriptor (cosine
 similarity 0, never the nearest neighbour of anything the map also holds) and the frame's mean valid coordinate.
 
+Each frame keeps at most `cells_per_frame` entries: its valid cells, evenly thinned, padded with invalid ones (600
+of 1200 at 240x320 gave the same accuracy as all of them on RedKitchen at half the file and search time).
 Descriptors are compressed by a PCA projection fitted on the map's valid cells (128 -> 64 dimensions for ALIKE-n
 halves the file and the query's similarity product at the same accuracy on RedKitchen: training/README.md,
 "Lookup scenes"), then L2-normalised again.
@@ -86,10 +88,19 @@ def encode_frames(encoder: AlikeCells, images_hw: list[np.ndarray], batch: int =
     return torch.cat(out)
 
 
-def build_map(encoder: AlikeCells, dataset: Dataset, dims: int, progress=None) -> LookupMap:
-    """Encode every frame of `dataset` and pair its cells with their targets; descriptors projected to `dims`.
-    Frames with fewer than MIN_VALID_CELLS cells of valid depth are skipped (and listed); none valid at all is
-    an error."""
+def keep_cells(valid_c: np.ndarray, cells: int) -> np.ndarray:
+    """Indices of the `cells` map entries of a frame: its valid cells, evenly thinned when there are more (in
+    row-major order, so the kept ones stay spread over the image), then invalid ones as padding."""
+    valid_idx, invalid_idx = np.flatnonzero(valid_c), np.flatnonzero(~valid_c)
+    if len(valid_idx) >= cells:
+        return valid_idx[np.linspace(0, len(valid_idx) - 1, cells).round().astype(np.int64)]
+    return np.concatenate([valid_idx, invalid_idx[: cells - len(valid_idx)]])
+
+
+def build_map(encoder: AlikeCells, dataset: Dataset, dims: int, cells_per_frame: int, progress=None) -> LookupMap:
+    """Encode every frame of `dataset` and pair its cells with their targets; descriptors projected to `dims`;
+    each frame keeps `cells_per_frame` entries (`keep_cells`; all of them when it has no more). Frames with fewer than
+    MIN_VALID_CELLS cells of valid depth are skipped (and listed); none valid at all is an error."""
     height, width = encoder.height, encoder.width
     descriptors, coords, valid, names, skipped = [], [], [], [], []
     frames = dataset.frames
@@ -119,9 +130,18 @@ def build_map(encoder: AlikeCells, dataset: Dataset, dims: int, progress=None) -
     global_fd = torch.stack([global_descriptor(d_cd) for d_cd in projected_fcd]).numpy()
     projected_fcd = projected_fcd.numpy()
     projected_fcd[~valid_fc] = 0.0
+    coords_fc3 = np.stack(coords)
+    if cells_per_frame < valid_fc.shape[1]:
+        kept_fc = np.stack([keep_cells(v, cells_per_frame) for v in valid_fc])
+        rows = np.arange(len(kept_fc))[:, None]
+        projected_fcd, coords_fc3, valid_fc = (
+            projected_fcd[rows, kept_fc],
+            coords_fc3[rows, kept_fc],
+            valid_fc[rows, kept_fc],
+        )
     return LookupMap(
         projected_fcd.astype(np.float32),
-        np.stack(coords).astype(np.float32),
+        coords_fc3.astype(np.float32),
         valid_fc,
         global_fd.astype(np.float32),
         projection_ed,

@@ -27,7 +27,7 @@ from ..data import Dataset
 from ..errors import ExportError
 from ..export import dense_io_contract, export_graph
 from ..targets import prepare_frame
-from .build import LookupMap, MapError, build_map
+from .build import MIN_VALID_CELLS, LookupMap, MapError, build_map
 from .encoder import AlikeCells, EncoderError, load_alike
 from .graph import LookupGraph
 
@@ -42,6 +42,7 @@ class LookupSettings:
     width: int = 320
     retrieve_frames: int = 8  # mapping frames searched per query (global-descriptor TopK)
     descriptor_dim: int = 64  # PCA dimensions of the map descriptors
+    cells_per_frame: int = 600  # map entries kept per frame, valid cells first (halves the file and the search)
     temperature: float = 0.02  # softmax temperature on cosine similarity
     max_file_mb: float = 100.0
 
@@ -134,6 +135,9 @@ def map_lookup_scene(
     record = encoder_record(encoder_path)
     # The size limit can be checked before any frame is encoded: every frame holds the same number of cells.
     cells = (settings.height // 8) * (settings.width // 8)
+    if settings.cells_per_frame < MIN_VALID_CELLS:
+        raise ExportError(f"cells_per_frame {settings.cells_per_frame} must be at least {MIN_VALID_CELLS}")
+    cells = min(cells, settings.cells_per_frame)
     dims = min(settings.descriptor_dim, encoder.dim)
     per_frame = cells * (dims + 12) + dims * 4
     upper_bytes = len(dataset.frames) * per_frame
@@ -145,7 +149,7 @@ def map_lookup_scene(
             f"{upper_bytes / 1e6:.1f} MB, over the limit of {settings.max_file_mb:g} MB; use at most {most} frames "
             "(for instance every second one) or raise --max-file-mb"
         )
-    lookup_map = build_map(encoder, dataset, dims, progress)
+    lookup_map = build_map(encoder, dataset, dims, settings.cells_per_frame, progress)
     graph = LookupGraph(encoder, lookup_map, settings.retrieve_frames, settings.temperature)
     mapping_s = time.perf_counter() - started
     training = {

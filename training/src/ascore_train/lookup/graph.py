@@ -52,8 +52,8 @@ class LookupGraph(nn.Module):
         frames_k = torch.topk(torch.matmul(self.map_global_fd, global_d), self.retrieve_frames).indices
         codes_kcd = self.map_codes_fcd[frames_k].to(torch.float32) * (1.0 / INT8_SCALE)
         coords_n3 = self.map_coords_fc3[frames_k].reshape(-1, 3)
-        # One [cells, cells] similarity block per retrieved frame, reduced at once while it is still in cache
-        # (one [cells, k * cells] product costs tract twice as much: it is bound by memory, not arithmetic).
+        # One [query cells, map cells] similarity block per retrieved frame, reduced at once while it is still in
+        # cache (one [query cells, k * map cells] product cost tract twice as much: memory-bound, not arithmetic).
         best, index = [], []
         for k in range(self.retrieve_frames):
             similarity_cc = torch.matmul(query_cd, codes_kcd[k].transpose(0, 1))
