@@ -1,13 +1,13 @@
-"""The lookup map: per mapping frame, the encoder's descriptor and the scene coordinate of every cell, and a
-global descriptor per frame for retrieval.
+"""The lookup map: per mapping frame, the encoder's descriptor and the scene coordinate of its cells with depth, and
+a global descriptor per frame for retrieval.
 
 Map entries come from the same per-cell targets as training (`targets.prepare_frame`: registered depth
-back-projected at the cell centres, world frame, metres). Cells without a target are kept in place, so that
-every frame holds the same number of cells and a graph can gather whole frames, with a zero descriptor (cosine
-similarity 0, never the nearest neighbour of anything the map also holds) and the frame's mean valid coordinate.
+back-projected at the cell centres, world frame, metres). Every frame holds the same number of entries, so that a
+graph can gather whole frames: `cells_per_frame` of them, its cells with depth evenly thinned (600 of 1200 at
+240x320 gave the same accuracy as all of them on RedKitchen at half the file and search time), padded when it has
+fewer with cells without depth, which get a zero descriptor (cosine similarity 0, never the nearest neighbour of
+anything the map also holds) and the frame's mean valid coordinate.
 
-Each frame keeps at most `cells_per_frame` entries: its valid cells, evenly thinned, padded with invalid ones (600
-of 1200 at 240x320 gave the same accuracy as all of them on RedKitchen at half the file and search time).
 Descriptors are compressed by a PCA projection fitted on the map's valid cells (128 -> 64 dimensions for ALIKE-n
 halves the file and the query's similarity product at the same accuracy on RedKitchen: training/README.md,
 "Lookup scenes"), then L2-normalised again.
@@ -35,7 +35,8 @@ class MapError(AscoreError):
 
 @dataclass
 class LookupMap:
-    """Map entries for `frames` frames of `cells` cells each (row-major cell order of the input's grid)."""
+    """Map entries for `frames` frames of `cells` entries each (which grid cells they are does not matter to a
+    query: it reads their descriptors and coordinates only)."""
 
     descriptors_fcd: np.ndarray  # float32, projected and L2-normalised; zero at invalid cells
     coords_fc3: np.ndarray  # float32, world metres
