@@ -65,8 +65,7 @@ def bench(ascore: str, model: Path, backend: str) -> float:
 
 
 def _map_frames(scene: Path) -> int:
-    sys.path.insert(0, str(REPO / "training" / "src"))
-    from ascore_train.contract import read_contract
+    from ascore_train.contract import read_contract  # the trainer's venv runs this script
 
     return read_contract(scene)["map"]["frames"]
 

@@ -168,7 +168,7 @@ def test_frames_without_depth_are_refused_and_nothing_is_written(tmp_path):
 def test_a_map_over_the_size_limit_is_refused_before_encoding(redkitchen, tmp_path):
     dataset = select_frames(open_dataset(redkitchen), "0-99")
     settings = LookupSettings(max_file_mb=3.0)
-    with pytest.raises(MapError, match=r"100 frames at 320x240 takes 4\.6 MB, over the limit of 3 MB; use at most 65"):
+    with pytest.raises(MapError, match=r"100 frames at 320x240 takes 4\.6 MB, over the limit of 3 MB; use at most 64"):
         map_lookup_scene(dataset, ALIKE / "alike-n.pth", tmp_path / "s.onnx", settings)
     _assert_nothing_written(tmp_path)
 

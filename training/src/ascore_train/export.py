@@ -150,7 +150,7 @@ def export_onnx(
     return contract
 
 
-def parity_max_abs_m(model: AScoreNet, path: str | Path, image_b1hw: torch.Tensor) -> float:
+def parity_max_abs_m(model: torch.nn.Module, path: str | Path, image_b1hw: torch.Tensor) -> float:
     """Largest |ONNX Runtime - PyTorch| over the output (metres) for one input; PyTorch in fp32 with the training
     attention path, so the check also covers the switch to plain MatMul/Softmax."""
     model = model.cpu().float().eval()
@@ -163,7 +163,9 @@ def parity_max_abs_m(model: AScoreNet, path: str | Path, image_b1hw: torch.Tenso
     return float(np.abs(actual_b3hw - expected_b3hw).max())
 
 
-def check_parity(model: AScoreNet, path: str | Path, image_b1hw: torch.Tensor, tolerance: float = PARITY_TOLERANCE):
+def check_parity(
+    model: torch.nn.Module, path: str | Path, image_b1hw: torch.Tensor, tolerance: float = PARITY_TOLERANCE
+):
     difference = parity_max_abs_m(model, path, image_b1hw)
     if not difference <= tolerance:
         raise ExportError(f"{path}: ONNX Runtime differs from PyTorch by {difference:.3g} m (> {tolerance:g})")

@@ -22,6 +22,7 @@ import torch
 
 from ..data import Dataset
 from ..errors import AscoreError
+from ..export import image_tensor
 from ..targets import prepare_frame
 from .encoder import AlikeCells
 
@@ -77,16 +78,10 @@ def project(descriptors_ncd: torch.Tensor, projection_ed: torch.Tensor) -> torch
     return torch.nn.functional.normalize(torch.matmul(descriptors_ncd, projection_ed), dim=-1, eps=1e-12)
 
 
-def encode_frames(encoder: AlikeCells, images_hw: list[np.ndarray], batch: int = 8) -> torch.Tensor:
-    """[N, cells, D] descriptors of uint8 images at the encoder's input size."""
-    out = []
+def encode_frame(encoder: AlikeCells, image_hw: np.ndarray) -> torch.Tensor:
+    """[cells, D] descriptors of a uint8 image at the encoder's input size."""
     with torch.no_grad():
-        for start in range(0, len(images_hw), batch):
-            chunk = np.stack(images_hw[start : start + batch]).astype(np.float32)
-            image_b1hw = torch.from_numpy(chunk / 255.0 * 2.0 - 1.0)[:, None]
-            d_bdhw = encoder(image_b1hw)
-            out.append(d_bdhw.flatten(2).transpose(1, 2))
-    return torch.cat(out)
+        return encoder(image_tensor(image_hw))[0].flatten(1).transpose(0, 1)
 
 
 def keep_cells(valid_c: np.ndarray, cells: int) -> np.ndarray:
@@ -112,7 +107,7 @@ def build_map(encoder: AlikeCells, dataset: Dataset, dims: int, cells_per_frame:
         if int(valid_c.sum()) < MIN_VALID_CELLS:
             skipped.append(frame.name)
             continue
-        (d_cd,) = encode_frames(encoder, [sample.image_hw])
+        d_cd = encode_frame(encoder, sample.image_hw)
         coords_c3 = sample.coords_3hw.reshape(3, -1).T.copy()
         coords_c3[~valid_c] = coords_c3[valid_c].mean(axis=0)
         descriptors.append(d_cd.numpy())

@@ -19,13 +19,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from ..contract import CONTRACT_FORMAT, INPUT_NAME, OUTPUT_NAME, onnx_session
+from ..contract import CONTRACT_FORMAT, INPUT_NAME, OUTPUT_NAME
 from ..data import Dataset
 from ..errors import ExportError
-from ..export import dense_io_contract, export_graph
+from ..export import check_parity, dense_io_contract, export_graph, image_tensor
 from ..targets import prepare_frame
 from .build import MIN_VALID_CELLS, LookupMap, MapError, build_map
 from .encoder import AlikeCells, EncoderError, load_alike
@@ -66,10 +65,10 @@ def encoder_record(path: Path) -> dict:
     }
 
 
-def map_bytes(lookup_map: LookupMap) -> int:
-    """Bytes the map adds to the file: int8 descriptors, float32 coordinates and global descriptors."""
-    f, c, d = lookup_map.descriptors_fcd.shape
-    return f * c * d + f * c * 3 * 4 + f * d * 4 + lookup_map.projection_ed.size * 4
+def map_bytes(frames: int, cells: int, dims: int, encoder_dim: int) -> int:
+    """Bytes a map adds to the file: int8 descriptors and float32 coordinates per entry, a float32 global
+    descriptor per frame, the float32 projection."""
+    return frames * (cells * (dims + 3 * 4) + dims * 4) + encoder_dim * dims * 4
 
 
 def build_lookup_contract(
@@ -104,20 +103,13 @@ def build_lookup_contract(
             "cells_per_frame": lookup_map.cells,
             "valid_cells": int(valid.sum()),
             "descriptor_dim": int(lookup_map.descriptors_fcd.shape[2]),
-            "bytes": map_bytes(lookup_map),
+            "bytes": map_bytes(lookup_map.frames, lookup_map.cells, *lookup_map.projection_ed.shape[::-1]),
             "frames_skipped": lookup_map.skipped,
         },
         "training": training,
         "accuracy": None,
     }
     return json.loads(json.dumps(contract))
-
-
-def _parity_max_abs_m(graph: LookupGraph, path: Path, image_b1hw: torch.Tensor) -> float:
-    with torch.no_grad():
-        expected = graph(image_b1hw).numpy()
-    (got,) = onnx_session(path, threads=1).run(None, {INPUT_NAME: image_b1hw.numpy()})
-    return float(np.abs(got - expected).max())
 
 
 def map_lookup_scene(
@@ -139,11 +131,10 @@ def map_lookup_scene(
         raise ExportError(f"cells_per_frame {settings.cells_per_frame} must be at least {MIN_VALID_CELLS}")
     cells = min(cells, settings.cells_per_frame)
     dims = min(settings.descriptor_dim, encoder.dim)
-    per_frame = cells * (dims + 12) + dims * 4
-    upper_bytes = len(dataset.frames) * per_frame
+    upper_bytes = map_bytes(len(dataset.frames), cells, dims, encoder.dim)
     limit_bytes = settings.max_file_mb * 1e6
     if upper_bytes > limit_bytes:
-        most = int(limit_bytes // per_frame)
+        most = int((limit_bytes - map_bytes(0, cells, dims, encoder.dim)) // map_bytes(1, cells, dims, 0))
         raise MapError(
             f"a map of {len(dataset.frames)} frames at {settings.width}x{settings.height} takes "
             f"{upper_bytes / 1e6:.1f} MB, over the limit of {settings.max_file_mb:g} MB; use at most {most} frames "
@@ -162,14 +153,12 @@ def map_lookup_scene(
     }
     contract = build_lookup_contract(graph, settings, record, lookup_map, training)
     sample = prepare_frame(next(f for f in dataset.frames if f.name == lookup_map.frame_names[0]), *graph.grid_px)
-    image_b1hw = torch.from_numpy(sample.image_hw.astype(np.float32) / 255.0 * 2.0 - 1.0)[None, None]
+    image_b1hw = image_tensor(sample.image_hw)
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(f".{out.name}.partial-{os.getpid()}")
     try:
         export_graph(graph, graph, (image_b1hw,), [INPUT_NAME], [OUTPUT_NAME], partial, contract)
-        parity_m = _parity_max_abs_m(graph, partial, image_b1hw)
-        if not parity_m <= PARITY_TOLERANCE_M:
-            raise ExportError(f"ONNX Runtime differs from PyTorch by {parity_m:.3g} m (tolerance {PARITY_TOLERANCE_M})")
+        check_parity(graph, partial, image_b1hw, tolerance=PARITY_TOLERANCE_M)
         size = partial.stat().st_size
         if size > limit_bytes:
             raise MapError(f"the scene file is {size / 1e6:.1f} MB, over the limit of {settings.max_file_mb:g} MB")

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .build import LookupMap
+from .build import LookupMap, global_descriptor, project
 from .encoder import AlikeCells
 
 INT8_SCALE = 127.0
@@ -47,16 +47,19 @@ class LookupGraph(nn.Module):
 
     def forward(self, image_b1hw: torch.Tensor) -> torch.Tensor:
         encoded_ce = self.encoder(image_b1hw)[0].flatten(1).transpose(0, 1)
-        query_cd = torch.nn.functional.normalize(torch.matmul(encoded_ce, self.projection_ed), dim=1, eps=1e-12)
-        global_d = torch.nn.functional.normalize(query_cd.mean(dim=0), dim=0, eps=1e-12)
-        frames_k = torch.topk(torch.matmul(self.map_global_fd, global_d), self.retrieve_frames).indices
-        codes_kcd = self.map_codes_fcd[frames_k].to(torch.float32) * (1.0 / INT8_SCALE)
+        query_cd = project(encoded_ce, self.projection_ed)
+        frame_scores_f = torch.matmul(self.map_global_fd, global_descriptor(query_cd))
+        frames_k = torch.topk(frame_scores_f, self.retrieve_frames).indices
+        codes_kcd = self.map_codes_fcd[frames_k].to(torch.float32)
+        # The int8 codes' scale goes on the smaller operand, so that similarities are cosines in [-1, 1] and the
+        # temperature has its nominal meaning.
+        query_scaled_cd = query_cd * (1.0 / INT8_SCALE)
         coords_n3 = self.map_coords_fc3[frames_k].reshape(-1, 3)
         # One [query cells, map cells] similarity block per retrieved frame, reduced at once while it is still in
         # cache (one [query cells, k * map cells] product cost tract twice as much: memory-bound, not arithmetic).
         best, index = [], []
         for k in range(self.retrieve_frames):
-            similarity_cc = torch.matmul(query_cd, codes_kcd[k].transpose(0, 1))
+            similarity_cc = torch.matmul(query_scaled_cd, codes_kcd[k].transpose(0, 1))
             index_c1 = torch.argmax(similarity_cc, dim=1, keepdim=True)
             best.append(torch.gather(similarity_cc, 1, index_c1))
             index.append(index_c1 + k * self.cells)
