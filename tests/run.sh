@@ -39,9 +39,9 @@ echo "== ruff"
 echo "== pytest (training)"
 "$venv/bin/python" -m pytest -q training/tests
 
-echo "== lookup scene for the Rust tests (ascore-train map --method lookup, issue 22)"
-# Built from the shared frames and encoder on every run (about a minute): the encoder's weights are not
-# committed, so neither is a scene that embeds them. tests/lookup_scene.rs reads both files.
+echo "== encoder scenes for the Rust tests (ascore-train map: lookup, issue 22; regression, issue 12)"
+# Built from the shared frames and encoder on every run (about three minutes): the encoder's weights are not
+# committed, so neither is a scene that embeds them. tests/encoder_scenes.rs reads these files.
 lookup_dir="$CARGO_TARGET_DIR/ascore-test-scenes"
 mkdir -p "$lookup_dir"
 export ASCORE_LOOKUP_SCENE="$lookup_dir/redkitchen-lookup.onnx"
@@ -52,6 +52,15 @@ export ASCORE_LOOKUP_TRAINER_EVAL="$lookup_dir/redkitchen-lookup.trainer-eval.js
 "$venv/bin/ascore-train" evaluate --model "$ASCORE_LOOKUP_SCENE" --dataset ../shared/data/7scenes-redkitchen \
   --split all --frames 60-67,260-267,460-467,660-667,860-867 --json "$ASCORE_LOOKUP_TRAINER_EVAL" --threads 2 \
   >/dev/null
+# The regression scene: 120 mapping frames (0-39, 400-439, 800-839), a short budget, evaluated by map itself on
+# the held-out 60-79, 460-479, 860-879 (--json); --min-accuracy 0 because a test build is not a product build.
+# One torch thread: two threads on a CPU that other work shares wait in OpenMP (1 s per step instead of 0.1).
+export ASCORE_FROZEN_SCENE="$lookup_dir/redkitchen-frozen.onnx"
+export ASCORE_FROZEN_TRAINER_EVAL="$lookup_dir/redkitchen-frozen.trainer-eval.json"
+"$venv/bin/ascore-train" map --dataset ../shared/data/7scenes-redkitchen --frames 0-99,400-499,800-899 \
+  --holdout 60-79,460-479,860-879 --holdout-gap 20 --encoder ../shared/pretrained/alike/alike-n.pth \
+  --minutes 2 --draws 4 --min-accuracy 0 --out "$ASCORE_FROZEN_SCENE" --json "$ASCORE_FROZEN_TRAINER_EVAL" \
+  --threads 1
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check

@@ -166,6 +166,10 @@ fn demo_scene_uploaded_over_http_localizes_held_out_frames_at_its_documented_acc
     assert_eq!(response.status().as_u16(), 201);
     let details: Value = response.json().expect("JSON");
     assert_eq!(details["id"], DEMO_SCENE);
+    assert!(
+        details["embedded_encoder"].is_null(),
+        "the demo is trained from scratch: no third-party weights"
+    );
     let documented = &details["contract"]["accuracy"];
     let documented_cm =
         documented["median_translation_cm"].as_f64().expect("documented accuracy in the contract");

@@ -14,6 +14,7 @@ use serde::Serialize;
 use super::problem::{Problem, ProblemDetails};
 use super::{AppState, check_declared_length, drain, require_admin, require_query};
 use crate::Error;
+use crate::model::EncoderNotice;
 use crate::scene::{Scene, SceneId};
 
 /// A registered scene.
@@ -37,6 +38,9 @@ pub struct SceneSummary {
     pub loaded_at: String,
     /// Runtime serving it (`tract`).
     pub backend: String,
+    /// The pretrained encoder whose third-party weights the file embeds, with their licence (the full text is
+    /// in the contract's `architecture.encoder.licence_text`); null for a scene trained from scratch.
+    pub embedded_encoder: Option<EncoderNotice>,
 }
 
 /// A registered scene with its contract.
@@ -85,6 +89,7 @@ fn summary(scene: &Scene) -> SceneSummary {
         sha256: scene.info.sha256.clone(),
         loaded_at: rfc3339(scene.info.loaded_at),
         backend: scene.model.backend_name().to_owned(),
+        embedded_encoder: contract.encoder.clone(),
     }
 }
 

@@ -108,6 +108,17 @@ impl SparseSpec {
     }
 }
 
+/// A pretrained encoder whose weights a scene file embeds (`architecture.encoder`, written by the trainer's
+/// lookup and frozen-encoder mapping): third-party weights under their own licence, which the file carries in
+/// `architecture.encoder.licence_text`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct EncoderNotice {
+    /// The encoder, e.g. `ALIKE-n`.
+    pub name: String,
+    /// Its licence, e.g. `BSD-3-Clause`.
+    pub licence: String,
+}
+
 /// The fields of the contract the server uses, validated; `raw` keeps the whole JSON.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Contract {
@@ -123,6 +134,8 @@ pub struct Contract {
     pub sparse: Option<SparseSpec>,
     /// Parameter count from `architecture.parameters`, when present.
     pub parameters: Option<u64>,
+    /// The embedded pretrained encoder, when the scene has one (`architecture.encoder`).
+    pub encoder: Option<EncoderNotice>,
     /// The contract as embedded in the file.
     pub raw: serde_json::Value,
 }
@@ -242,7 +255,22 @@ impl Contract {
             ));
         }
         let parameters = raw.pointer("/architecture/parameters").and_then(serde_json::Value::as_u64);
-        Ok(Self { mode: c.mode, input: c.input, stride: c.stride, output: c.output, sparse, parameters, raw })
+        let encoder = match raw.pointer("/architecture/encoder") {
+            None => None,
+            Some(value) => Some(serde_json::from_value(value.clone()).map_err(|e| {
+                Error::InvalidContract(format!("architecture.encoder needs a name and a licence: {e}"))
+            })?),
+        };
+        Ok(Self {
+            mode: c.mode,
+            input: c.input,
+            stride: c.stride,
+            output: c.output,
+            sparse,
+            parameters,
+            encoder,
+            raw,
+        })
     }
 
     /// Output grid size in cells: (rows, columns).
@@ -271,6 +299,20 @@ mod tests {
         assert_eq!(contract.cells_hw(), (15, 20));
         assert_eq!(contract.parameters, Some(841_507));
         assert_eq!(contract.raw["scene_offset"][2], 0.3);
+        assert_eq!(contract.encoder, None);
+    }
+
+    #[test]
+    fn names_an_embedded_encoder_and_its_licence() {
+        let mut json = contract_json();
+        json["architecture"]["encoder"] =
+            serde_json::json!({"name": "ALIKE-n", "licence": "BSD-3-Clause", "licence_text": "..."});
+        let contract = Contract::from_json(&json.to_string()).expect("valid");
+        let notice = EncoderNotice { name: "ALIKE-n".into(), licence: "BSD-3-Clause".into() };
+        assert_eq!(contract.encoder, Some(notice));
+        json["architecture"]["encoder"] = serde_json::json!({"name": "ALIKE-n"});
+        let error = Contract::from_json(&json.to_string()).expect_err("no licence");
+        assert_eq!(error.code(), "invalid_contract");
     }
 
     #[test]

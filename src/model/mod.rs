@@ -20,8 +20,8 @@ pub use backend::{
     BackendKind, BackendOptions, Device, GraphSpec, InferenceBackend, build_backend, set_inference_threads,
 };
 pub use contract::{
-    CONTRACT_FORMAT, CONTRACT_KEY, Contract, DetectorSpec, FeaturesSpec, HeadSpec, InputSpec, OutputSpec,
-    SparseSpec,
+    CONTRACT_FORMAT, CONTRACT_KEY, Contract, DetectorSpec, EncoderNotice, FeaturesSpec, HeadSpec, InputSpec,
+    OutputSpec, SparseSpec,
 };
 pub use graph::cut;
 pub use keypoints::{sample_bilinear, select_keypoints};

@@ -157,28 +157,63 @@ def build_parser() -> argparse.ArgumentParser:
     )
     triangulate.add_argument("--no-depth-check", action="store_true", help="ignore depth maps (RGB only)")
 
+    from .frozen.mapping import RegressionSettings
     from .lookup.export import LookupSettings
 
     defaults = LookupSettings()
-    mapping = commands.add_parser("map", help="build a lookup scene from RGB-D frames with poses (no training)")
-    mapping.add_argument("--method", required=True, choices=["lookup"], help="lookup: frozen encoder + map")
-    _add_dataset_args(mapping, "train")
+    regression = RegressionSettings()
+    mapping = commands.add_parser(
+        "map",
+        help="map a scene from RGB-D frames with poses: regression on a frozen encoder (default) or lookup",
+    )
+    mapping.add_argument(
+        "--method",
+        default="regression",
+        choices=["regression", "lookup"],
+        help="regression: train A-SCoRe's head on the frozen encoder in --minutes; lookup: no training",
+    )
+    _add_dataset_args(mapping, None)
     mapping.add_argument("--encoder", required=True, help="an ALIKE state dict (.pth) with its LICENSE beside it")
     mapping.add_argument("--out", required=True, help="the .onnx scene file to write")
     mapping.add_argument("--height", type=int, default=defaults.height)
     mapping.add_argument("--width", type=int, default=defaults.width)
-    mapping.add_argument(
+    mapping.add_argument("--threads", type=int, help="torch intra-op threads")
+    group = mapping.add_argument_group("regression")
+    group.add_argument("--minutes", type=float, default=regression.minutes, help="wall-clock budget of the mapping")
+    group.add_argument(
+        "--holdout",
+        default=regression.holdout,
+        help="frames to evaluate on and not map: auto (the last fifth of five equal runs), none, or a frame spec",
+    )
+    group.add_argument(
+        "--holdout-gap", type=int, default=regression.holdout_gap, help="mapping frames this near one are dropped"
+    )
+    group.add_argument(
+        "--min-accuracy",
+        type=float,
+        default=regression.min_pct_10cm_5deg,
+        help="write the file only if this %% of held-out frames are within 10 cm / 5 deg",
+    )
+    group.add_argument("--head", default=regression.head, choices=["mlp", "attention"], help="the trained part")
+    group.add_argument("--draws", type=int, default=regression.draws, help="bank entries per frame (1 unwarped)")
+    group.add_argument("--batch-size", type=int, default=regression.batch_size)
+    group.add_argument("--lr", type=float, default=regression.lr)
+    group.add_argument("--seed", type=int, default=regression.seed)
+    group.add_argument("--device", default=regression.device, choices=["auto", "cpu", "cuda"])
+    group.add_argument("--accuracy", help="with --holdout none: an evaluate JSON of the same recipe to record")
+    group.add_argument("--json", help="write the held-out evaluation (per frame and summary) here")
+    group = mapping.add_argument_group("lookup")
+    group.add_argument(
         "--retrieve-frames", type=int, default=defaults.retrieve_frames, help="mapping frames searched per query"
     )
-    mapping.add_argument(
+    group.add_argument(
         "--descriptor-dim", type=int, default=defaults.descriptor_dim, help="PCA dimensions of the map descriptors"
     )
-    mapping.add_argument(
+    group.add_argument(
         "--cells-per-frame", type=int, default=defaults.cells_per_frame, help="map entries kept per frame"
     )
-    mapping.add_argument("--temperature", type=float, default=defaults.temperature, help="softmax temperature")
-    mapping.add_argument("--max-file-mb", type=float, default=defaults.max_file_mb, help="refuse larger maps")
-    mapping.add_argument("--threads", type=int, help="torch intra-op threads")
+    group.add_argument("--temperature", type=float, default=defaults.temperature, help="softmax temperature")
+    group.add_argument("--max-file-mb", type=float, default=defaults.max_file_mb, help="refuse larger maps")
     return parser
 
 
@@ -244,12 +279,111 @@ def _lines(items: list, what: str):
 
 def _map(args) -> int:
     import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.method == "lookup":
+        if args.split is None:
+            args.split = "train"  # the lookup's default since issue 22
+        return _map_lookup(args)
+    return _map_regression(args)
+
+
+def _map_regression(args) -> int:
+    from tqdm import tqdm
+
+    from .frozen.mapping import RegressionSettings, map_regression_scene
+
+    settings = RegressionSettings(
+        height=args.height,
+        width=args.width,
+        head=args.head,
+        minutes=args.minutes,
+        draws=args.draws,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        holdout=args.holdout,
+        holdout_gap=args.holdout_gap,
+        min_pct_10cm_5deg=args.min_accuracy,
+        device=args.device,
+    )
+    if args.accuracy and args.holdout != "none":
+        raise AscoreError("--accuracy records a development run's accuracy; it goes with --holdout none")
+    accuracy = None
+    if args.accuracy:
+        accuracy = {**_read_accuracy(args), "source": f"development run ({Path(args.accuracy).name})"}
+    tty = sys.stderr.isatty()
+    state = {"next_line": 0.1, "shown": 0, "bar": None, "frames_bar": None}
+
+    def frames_progress(done: int, total: int) -> None:
+        if tty:
+            if state["frames_bar"] is None:
+                state["frames_bar"] = tqdm(total=total, desc="encode", unit="frame")
+            state["frames_bar"].update(done - state["frames_bar"].n)
+            if done == total:
+                state["frames_bar"].close()
+        elif done == total or done % max(1, total // 10) == 0:
+            print(f"map: encoded {done}/{total} frames", file=sys.stderr, flush=True)
+
+    def train_progress(elapsed_s: float, budget_s: float, iteration: int, loss_m: float, lr: float) -> None:
+        """A bar over the training's seconds on a terminal (tqdm's ETA), else a line every tenth of them."""
+        if tty:
+            if state["bar"] is None:
+                state["bar"] = tqdm(total=round(budget_s), desc="train", unit="s")
+            bar = state["bar"]
+            step = round(elapsed_s) - state["shown"]
+            if step > 0:
+                bar.update(step)
+                state["shown"] += step
+            bar.set_postfix(it=iteration, loss=f"{loss_m:.3f}m", lr=f"{lr:.1e}", refresh=False)
+        elif elapsed_s >= state["next_line"] * budget_s:
+            state["next_line"] += 0.1
+            left = max(budget_s - elapsed_s, 0.0)
+            print(
+                f"map: train {elapsed_s:.0f} s, {iteration} it, loss {loss_m:.3f} m, lr {lr:.1e}, ETA {left:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    dataset = _open(args)
+    try:
+        contract, report = map_regression_scene(
+            dataset, args.encoder, args.out, settings, accuracy, frames_progress, train_progress
+        )
+    finally:
+        if state["bar"] is not None:
+            state["bar"].close()
+    if report is not None and args.json:
+        from .evaluate import write_report
+
+        write_report(report, args.json)
+    trained = contract["training"]
+    size_mb = Path(args.out).stat().st_size / 1e6
+    print(
+        f"{args.out}: {trained['frames']} frames x {trained['draws']} draws, {trained['iterations']} iterations in "
+        f"{trained['mapping_seconds']} s, {size_mb:.1f} MB"
+    )
+    accuracy = contract["accuracy"]
+    if accuracy is not None:
+        median = accuracy.get("median_translation_cm")
+        rotation = accuracy.get("median_rotation_deg")
+        median_text = "not localized" if median is None else f"{median:.1f} cm / {rotation:.2f} deg"
+        print(
+            f"held out ({accuracy['frames']} frames, {accuracy['source']}): median {median_text}, "
+            f"{accuracy['pct_5cm_5deg']:.1f} % within 5 cm / 5 deg, "
+            f"{accuracy['pct_10cm_5deg']:.1f} % within 10 cm / 5 deg"
+        )
+    else:
+        print("held out: none (--holdout none without --accuracy): the accuracy of this scene is not known")
+    return 0
+
+
+def _map_lookup(args) -> int:
     from tqdm import tqdm
 
     from .lookup.export import LookupSettings, map_lookup_scene
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     settings = LookupSettings(
         height=args.height,
         width=args.width,

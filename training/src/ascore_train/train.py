@@ -341,6 +341,18 @@ def prepare_optimisation(
     return optimizer, scaler
 
 
+def optimiser_step(loss: torch.Tensor, optimizer: torch.optim.Optimizer, scaler) -> None:
+    """One step: gradients cleared, back-propagated (through `scaler` for fp16 autocast, when there is one), applied."""
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        loss.backward()
+        optimizer.step()
+
+
 def optimisation_loop(
     config: TrainConfig, loader, forward, model, optimizer, scaler, precision, start: int, payload, make_payload, desc
 ) -> dict:
@@ -368,14 +380,7 @@ def optimisation_loop(
                 torch.autocast(device.type, dtype=autocast_dtype) if autocast_dtype is not None else nullcontext()
             )
             loss, errors = forward(batch, precision_context)
-            optimizer.zero_grad(set_to_none=True)
-            if scaler is not None:
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                loss.backward()
-                optimizer.step()
+            optimiser_step(loss, optimizer, scaler)
             last_loss = float(loss.detach())
             median_cm = float(errors.detach().median()) * 100 if errors.numel() else float("nan")
             losses.append(last_loss)
