@@ -144,6 +144,15 @@ class MultiHeadAttention(nn.Module):
         return self.merge(out_bdn)
 
 
+def set_attention_impl(network: nn.Module, impl: str) -> None:
+    """Switch every attention layer of `network` to "sdpa" (training) or "matmul" (export)."""
+    if impl not in ("sdpa", "matmul"):
+        raise ValueError(f"unknown attention implementation {impl!r}")
+    for module in network.modules():
+        if isinstance(module, MultiHeadAttention):
+            module.impl = impl
+
+
 class AttentionalLayer(nn.Module):
     """Self-attention layer with the concatenate-then-MLP residual update: x + MLP([x | merge(attn(x))])."""
 
@@ -193,11 +202,7 @@ class AttentionEncoder(nn.Module):
         self.register_buffer("scene_centre_xyz_m", torch.zeros(3))
 
     def set_attention_impl(self, impl: str) -> None:
-        if impl not in ("sdpa", "matmul"):
-            raise ValueError(f"unknown attention implementation {impl!r}")
-        for module in self.modules():
-            if isinstance(module, MultiHeadAttention):
-                module.impl = impl
+        set_attention_impl(self, impl)
 
     def encode(self, image_b1hw: torch.Tensor) -> torch.Tensor:
         """image_b1hw in [-1, 1] -> the attention output per cell, [B, D, H/8, W/8]."""

@@ -17,6 +17,7 @@ import torch
 
 from ..augment import AugmentConfig, augment_sample
 from ..errors import AscoreError
+from ..export import image_tensor
 from ..targets import FrameSample
 
 # A frame with fewer cells with depth than this teaches the head nothing and is left out of the bank.
@@ -49,10 +50,6 @@ class FeatureBank:
         plain = torch.arange(0, self.entries, self.draws)
         coords_n3 = self.coords_e3n[plain].permute(0, 2, 1)[self.valid_en[plain]]
         return coords_n3.double().mean(dim=0).numpy()
-
-
-def _normalised(image_hw: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(image_hw.astype(np.float32) / 255.0 * 2.0 - 1.0)[None, None]
 
 
 def build_feature_bank(
@@ -90,7 +87,7 @@ def build_feature_bank(
                     image_hw, coords_3hw, valid_hw, _ = augment_sample(
                         sample.image_hw, sample.depth_mm_hw, sample.k_in, sample.world_from_camera, rng, augment
                     )
-                features_1chw = encoder(_normalised(image_hw).to(device or "cpu"))
+                features_1chw = encoder(image_tensor(image_hw).to(device or "cpu"))
                 features_enc[entry] = features_1chw[0].flatten(1).T.cpu()
                 coords_e3n[entry] = torch.from_numpy(np.ascontiguousarray(coords_3hw)).flatten(1)
                 valid_en[entry] = torch.from_numpy(np.ascontiguousarray(valid_hw)).flatten()

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from ..model import AttentionalLayer, CoordinateHead, MultiHeadAttention
+from ..model import AttentionalLayer, CoordinateHead, set_attention_impl
 
 
 @dataclass(frozen=True)
@@ -55,9 +55,7 @@ class CellHead(nn.Module):
         self.register_buffer("scene_centre_xyz_m", torch.zeros(3))
 
     def set_attention_impl(self, impl: str) -> None:
-        for module in self.modules():
-            if isinstance(module, MultiHeadAttention):
-                module.impl = impl
+        set_attention_impl(self, impl)
 
     def forward_cells(self, features_bcn: torch.Tensor) -> torch.Tensor:
         """[B, C, N] descriptors -> [B, 3, N] world coordinates."""
