@@ -151,9 +151,29 @@ fn ascore_eval_agrees_with_the_trainers_evaluate(scene: &EncoderScene) {
     eprintln!("ascore eval {a}\ntrainer {b}");
     assert_eq!(a["frames"], b["frames"]);
     let median = |s: &Value| s["median_translation_cm"].as_f64().expect("median");
-    // Two decoders, two resizers, two RANSACs: the medians agree to a fraction of the error itself.
+    // Two decoders, two resizers, two RANSACs: per frame the poses differ by RANSAC's noise, which grows with the
+    // scene's error. The server's median must lie inside the distribution-free 95 % interval of the trainer's
+    // median over its own frames (order statistics n/2 -+ 1.96 sqrt(n)/2), or within 5 % or 0.5 cm of it.
+    // A scene of a few cm has a narrow interval; a short test build at tens of cm (CI's was 36 cm) a wide one.
+    let mut errors_cm: Vec<f64> = report["frames"]
+        .as_array()
+        .expect("frames")
+        .iter()
+        .map(|f| f["translation_cm"].as_f64().filter(|_| f["localized"] == true).unwrap_or(f64::INFINITY))
+        .collect();
+    errors_cm.sort_by(f64::total_cmp);
+    let n = errors_cm.len() as f64;
+    let half_width = 1.96 * n.sqrt() / 2.0;
+    let (low, high) = (
+        errors_cm[((n / 2.0 - half_width).floor().max(0.0)) as usize],
+        errors_cm[((n / 2.0 + half_width).ceil() as usize).min(errors_cm.len() - 1)],
+    );
     let tolerance_cm = (0.05 * median(b)).max(0.5);
-    assert!((median(a) - median(b)).abs() < tolerance_cm, "medians {} vs {} cm", median(a), median(b));
+    let (ours, theirs) = (median(a), median(b));
+    assert!(
+        (low..=high).contains(&ours) || (ours - theirs).abs() < tolerance_cm,
+        "median {ours} cm outside the trainer's 95 % interval {low}..{high} cm (its median {theirs} cm)"
+    );
     let share = |s: &Value| s["pct_5cm_5deg"].as_f64().expect("share");
     assert!((share(a) - share(b)).abs() <= 10.0, "{} vs {} % within 5 cm / 5 deg", share(a), share(b));
 }

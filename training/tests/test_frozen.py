@@ -82,6 +82,27 @@ def test_budgets_that_cannot_pay_for_one_pass_are_refused(samples):
         train_head(head, bank, HeadTrainConfig(seconds=1e-3, batch_size=1))
 
 
+def test_a_fixed_step_count_trains_the_same_head_twice_and_refuses_less_than_one_pass(samples, capsys):
+    encoder = AlikeCells(load_alike(ALIKE / "alike-t.pth"), 64, 96)
+    bank = build_feature_bank(encoder, samples, draws=2, augment=AugmentConfig(), seed=0)
+
+    def trained(iterations: int) -> tuple[CellHead, int]:
+        torch.manual_seed(0)
+        head = CellHead(encoder.dim, get_head_preset("mlp"))
+        head.scene_centre_xyz_m.copy_(torch.from_numpy(bank.scene_centre_xyz_m()).float())
+        config = HeadTrainConfig(seconds=None, iterations=iterations, batch_size=1)
+        return head, train_head(head, bank, config).iterations
+
+    (a, steps), (b, _) = trained(7), trained(7)
+    assert steps == 7
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+    with pytest.raises(BudgetError, match="5 steps shows the head 5 of the 6 bank entries"):
+        trained(5)
+    argv = ["map", "--dataset", "x", "--encoder", "e.pth", "--out", "o.onnx", "--minutes", "1", "--iterations", "9"]
+    assert main(argv) == 2
+    assert "--minutes and --iterations are two ways to say how long to train: give one" in capsys.readouterr().err
+
+
 def test_the_schedule_follows_the_spent_share_of_the_budget():
     assert budget_lr(0.0, 60.0, 1e-3) == 1e-3
     assert budget_lr(19.9, 60.0, 1e-3) == 1e-3

@@ -11,6 +11,7 @@ from ascore_train.data import open_dataset, select_frames
 from ascore_train.targets import load_cache, prepare_cache
 from ascore_train.train import (
     TrainConfig,
+    _autocast,
     config_summary,
     coordinate_loss,
     load_checkpoint,
@@ -207,3 +208,12 @@ def test_a_fine_tune_of_a_scene_file_records_what_it_started_from(cache, tmp_pat
     assert "init_from" not in read_contract(scene)["training"]
     assert config_summary({"augment": True, "lr": 1e-4})["augment_probability"] == 1.0
     assert config_summary({"augment": False})["augment_probability"] == 0.0
+
+
+def test_cpu_autocast_is_bf16_only_where_the_cpu_runs_bf16_natively():
+    """Regression (2026-12-17): bf16 autocast on an AVX2-only CPU is emulated, 12x slower than fp32 (4.1 s per
+    frozen-head step instead of 0.34 s), which left CI's time-budgeted test scene at 36 cm."""
+    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    dtype, needs_scaler = _autocast(torch.device("cpu"), "auto")
+    assert dtype is (torch.bfloat16 if native else None) and not needs_scaler
+    assert _autocast(torch.device("cpu"), "fp32") == (None, False)

@@ -179,7 +179,14 @@ def build_parser() -> argparse.ArgumentParser:
     mapping.add_argument("--width", type=int, default=defaults.width)
     mapping.add_argument("--threads", type=int, help="torch intra-op threads")
     group = mapping.add_argument_group("regression")
-    group.add_argument("--minutes", type=float, default=regression.minutes, help="wall-clock budget of the mapping")
+    group.add_argument(
+        "--minutes", type=float, help=f"wall-clock budget of the mapping (default {regression.minutes:g})"
+    )
+    group.add_argument(
+        "--iterations",
+        type=int,
+        help="train exactly this many steps instead of for --minutes: the same scene on any machine (one thread)",
+    )
     group.add_argument(
         "--holdout",
         default=regression.holdout,
@@ -268,15 +275,6 @@ def _run(args) -> int:
     raise AssertionError(args.command)
 
 
-def _lines(items: list, what: str):
-    """Progress for a log (stderr not a terminal): one line at every tenth of `items`, as `ascore eval` does."""
-    step = max(1, len(items) // 10)
-    for done, item in enumerate(items, start=1):
-        yield item
-        if done % step == 0 or done == len(items):
-            print(f"{what}: {done}/{len(items)} frames", file=sys.stderr, flush=True)
-
-
 def _map(args) -> int:
     import torch
 
@@ -294,11 +292,14 @@ def _map_regression(args) -> int:
 
     from .frozen.mapping import RegressionSettings, map_regression_scene
 
+    if args.minutes is not None and args.iterations is not None:
+        raise AscoreError("--minutes and --iterations are two ways to say how long to train: give one")
     settings = RegressionSettings(
         height=args.height,
         width=args.width,
         head=args.head,
-        minutes=args.minutes,
+        minutes=RegressionSettings.minutes if args.minutes is None else args.minutes,
+        iterations=args.iterations,
         draws=args.draws,
         batch_size=args.batch_size,
         lr=args.lr,
@@ -326,22 +327,23 @@ def _map_regression(args) -> int:
         elif done == total or done % max(1, total // 10) == 0:
             print(f"map: encoded {done}/{total} frames", file=sys.stderr, flush=True)
 
-    def train_progress(elapsed_s: float, budget_s: float, iteration: int, loss_m: float, lr: float) -> None:
-        """A bar over the training's seconds on a terminal (tqdm's ETA), else a line every tenth of them."""
+    unit = "it" if args.iterations is not None else "s"
+
+    def train_progress(done: float, total: float, iteration: int, loss_m: float, lr: float) -> None:
+        """A bar over the training's seconds or steps on a terminal (tqdm's ETA), else a line every tenth."""
         if tty:
             if state["bar"] is None:
-                state["bar"] = tqdm(total=round(budget_s), desc="train", unit="s")
+                state["bar"] = tqdm(total=round(total), desc="train", unit=unit)
             bar = state["bar"]
-            step = round(elapsed_s) - state["shown"]
+            step = round(done) - state["shown"]
             if step > 0:
                 bar.update(step)
                 state["shown"] += step
             bar.set_postfix(it=iteration, loss=f"{loss_m:.3f}m", lr=f"{lr:.1e}", refresh=False)
-        elif elapsed_s >= state["next_line"] * budget_s:
+        elif done >= state["next_line"] * total:
             state["next_line"] += 0.1
-            left = max(budget_s - elapsed_s, 0.0)
             print(
-                f"map: train {elapsed_s:.0f} s, {iteration} it, loss {loss_m:.3f} m, lr {lr:.1e}, ETA {left:.0f} s",
+                f"map: train {done:.0f}/{total:.0f} {unit}, {iteration} it, loss {loss_m:.3f} m, lr {lr:.1e}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -380,9 +382,8 @@ def _map_regression(args) -> int:
 
 
 def _map_lookup(args) -> int:
-    from tqdm import tqdm
-
     from .lookup.export import LookupSettings, map_lookup_scene
+    from .progress import progress as show_progress
 
     settings = LookupSettings(
         height=args.height,
@@ -399,9 +400,7 @@ def _map_lookup(args) -> int:
         args.encoder,
         args.out,
         settings,
-        progress=lambda frames: (
-            tqdm(frames, desc="map", unit="frame") if sys.stderr.isatty() else _lines(frames, "map")
-        ),
+        progress=lambda frames: show_progress(frames, "map"),
     )
     size_mb = Path(args.out).stat().st_size / 1e6
     mapped = contract["map"]

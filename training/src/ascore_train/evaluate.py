@@ -23,6 +23,7 @@ import numpy as np
 from .contract import INPUT_NAME, onnx_session, read_contract
 from .data import Dataset, Frame, read_gray_image
 from .errors import AscoreError, ExportError
+from .progress import progress as show_progress
 from .targets import cell_centres_px
 
 THRESHOLDS = {
@@ -153,7 +154,6 @@ def evaluate(
 ) -> dict:
     """Localize every frame of `dataset` with the model; returns {"model", "dataset", "summary", "frames"}.
     threshold_px None: 10 px for dense models; sparse models go to sparse.evaluate_sparse (12 * width / 640 px)."""
-    from tqdm import tqdm
 
     model_path = Path(model_path)
     if not model_path.is_file():
@@ -170,7 +170,7 @@ def evaluate(
     session = onnx_session(model_path, threads)
     per_frame = [
         localize_frame(session, contract, frame, threshold_px, min_inliers)
-        for frame in tqdm(dataset.frames, desc="evaluate", unit="frame", disable=not progress)
+        for frame in show_progress(dataset.frames, "evaluate", enabled=progress)
     ]
     return {
         "model": str(model_path),
@@ -208,7 +208,6 @@ def evaluate_bias(
 ) -> dict:
     """bias.bias_check of a dense ONNX model on `dataset`'s frames (which need depth: normally the mapping
     frames), targets computed as `prepare` does at the model's input size."""
-    from tqdm import tqdm
 
     from .bias import bias_check
     from .targets import prepare_frame
@@ -218,8 +217,7 @@ def evaluate_bias(
     if any(frame.depth_path is None for frame in dataset.frames):
         raise AscoreError("--bias-check needs frames with depth (the model's mapping frames)")
     samples = (
-        prepare_frame(frame, height, width)
-        for frame in tqdm(dataset.frames, desc="bias check", unit="frame", disable=not progress)
+        prepare_frame(frame, height, width) for frame in show_progress(dataset.frames, "bias check", enabled=progress)
     )
     return bias_check(predict, samples, threshold_px)
 

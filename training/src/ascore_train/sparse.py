@@ -38,6 +38,7 @@ from .detector import DetectorConfig, HarrisDetector, normalise_image, select_ke
 from .errors import ExportError
 from .export import check_export_size, export_graph
 from .model import AttentionEncoder, Preset
+from .progress import progress as show_progress
 
 STRIDE = 8
 OPSET = 17
@@ -425,7 +426,6 @@ def evaluate_sparse(
     progress: bool = True,
 ) -> dict:
     """Localize every frame of `dataset` with a sparse model; the same report as evaluate.evaluate."""
-    from tqdm import tqdm
 
     from .evaluate import summarise
 
@@ -434,7 +434,7 @@ def evaluate_sparse(
         threshold_px = default_threshold_px(localizer.width)
     per_frame = [
         localize_frame_sparse(localizer, frame, threshold_px, min_inliers)
-        for frame in tqdm(dataset.frames, desc="evaluate", unit="frame", disable=not progress)
+        for frame in show_progress(dataset.frames, "evaluate", enabled=progress)
     ]
     return {
         "model": str(model_path),

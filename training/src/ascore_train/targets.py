@@ -19,10 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from .data import Dataset, Frame, Intrinsics, load_color_depth_m, read_gray_image
 from .errors import CheckpointError
+from .progress import progress as show_progress
 
 STRIDE = 8
 CACHE_VERSION = 1
@@ -155,7 +155,7 @@ def prepare_cache(
     folder.mkdir(parents=True, exist_ok=True)
     started = time.time()
     valid_cells = total_cells = 0
-    for frame in tqdm(dataset.frames, desc=f"prepare {height}x{width}", disable=not progress, unit="frame"):
+    for frame in show_progress(dataset.frames, f"prepare {height}x{width}", enabled=progress):
         path = _cache_file(folder, frame.name)
         if path.exists() and not force:
             sample = load_sample(path)

@@ -206,7 +206,7 @@ class TrainConfig:
     schedule: str = "scaled"  # "scaled" (the paper's shape over N) or "paper" (absolute iteration counts)
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
-    precision: str = "auto"  # auto (bf16 autocast on CPU, bf16/fp16 on CUDA) | fp32
+    precision: str = "auto"  # auto (bf16 autocast on a CPU with native bf16, else fp32; bf16/fp16 on CUDA) | fp32
     augment: bool = True
     # Share of samples warped (AugmentConfig.probability). 0.5, not the reference's 1.0: a model that never sees an
     # unwarped frame shrinks its coordinate maps toward the image centre on real queries (issue 21, training/README).
@@ -239,7 +239,15 @@ def _autocast(device: torch.device, precision: str):
         raise CheckpointError(f"unknown precision {precision!r}; use auto or fp32")
     if device.type == "cuda":
         return (torch.bfloat16, False) if torch.cuda.is_bf16_supported() else (torch.float16, True)
-    return torch.bfloat16, False  # CPU: bf16 autocast, ~2x faster where AMX is present (stack-notes)
+    # CPU: bf16 autocast only where oneDNN has native bf16 (AVX512-BF16 or AMX): about 2x faster with AMX
+    # (stack-notes), but emulated on an AVX2-only CPU, where one frozen-head step took 4.1 s instead of 0.34 s
+    # in fp32 (CI's slow scenes, 2026-12-17).
+    return (torch.bfloat16, False) if cpu_has_native_bf16() else (None, False)
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU runs oneDNN's bf16 kernels natively (the check PyTorch's own bf16 CPU paths use)."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def checkpoint_path(out_dir: str | Path) -> Path:

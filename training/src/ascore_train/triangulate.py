@@ -63,11 +63,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from .data import Dataset, Frame, Intrinsics, load_color_depth_m, read_gray_image
 from .detector import DetectorConfig, HarrisDetector, normalise_image, select_keypoints
 from .errors import CheckpointError, DatasetError
+from .progress import progress as show_progress
 from .targets import resample_depth_nearest_mm
 
 SPARSE_CACHE_VERSION = 1
@@ -805,7 +805,7 @@ def prepare_sparse_cache(
     detector = HarrisDetector(detector_config).eval()
     views = [
         _prepare_view(frame, height, width, detector, match)
-        for frame in tqdm(frames, desc="keypoints", disable=not progress, unit="frame")
+        for frame in show_progress(frames, "keypoints", enabled=progress)
     ]
     offsets = np.concatenate([[0], np.cumsum([len(v.keypoints) for v in views])]).astype(np.int64)
     pairs = neighbour_pairs(views, match)
@@ -816,7 +816,7 @@ def prepare_sparse_cache(
             "poses?); select frames that see the same surfaces from different positions"
         )
     matches, pair_stats = [], []
-    for i, j in tqdm(pairs, desc="matching", disable=not progress, unit="pair"):
+    for i, j in show_progress(pairs, "matching", "pair", enabled=progress):
         kept, ncc, appearance, consistent = match_pair(views[i], views[j], match)
         pair_stats.append((i, j, appearance, consistent))
         if len(kept):

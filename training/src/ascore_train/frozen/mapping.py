@@ -1,6 +1,7 @@
 """`ascore-train map` (regression on a frozen encoder): frames with poses and depth -> one checked scene file.
 
-Steps, all inside one wall-clock budget (`minutes`) except the export and the evaluation after it:
+Steps, all inside one wall-clock budget (`minutes`) except the export and the evaluation after it (or, with
+`iterations`, a fixed step count and no budget: the same scene on any machine):
 1. split the capture into mapping and held-out frames (`holdout_split`);
 2. targets of the mapping frames (`targets.prepare_frame`) and the feature bank (`features.build_feature_bank`),
    refused early when the budget cannot pay for it;
@@ -59,6 +60,9 @@ class RegressionSettings:
     width: int = 320
     head: str = "mlp"
     minutes: float = 15.0
+    # A fixed number of training steps instead of `minutes` (then not used): the scene is the same on every
+    # machine (one torch thread), which tests and comparisons need; the bank then has `draws` per frame.
+    iterations: int | None = None
     # Bank entries per frame: the frame itself and draws - 1 warps; fewer when the bank would take more than
     # BANK_SHARE of the budget or more than max_bank_mb.
     draws: int = 24
@@ -133,12 +137,12 @@ def build_contract(
 
 def bank_draws(settings: RegressionSettings, encoder_dim: int, frames: int, entry_s: float, left_s: float) -> int:
     """`settings.draws`, or fewer so that the bank fits `max_bank_mb` and, at `entry_s` seconds per encoded entry,
-    BANK_SHARE of the `left_s` seconds of budget; at least 1 (the frames themselves)."""
+    BANK_SHARE of the `left_s` seconds of budget (not with `settings.iterations`); at least 1 (the frames)."""
     cells = (settings.height // 8) * (settings.width // 8)
     entry_bytes = cells * (encoder_dim * 2 + 3 * 4 + 1)
     frames = max(frames, 1)
     by_memory = int(settings.max_bank_mb * 1e6 // (entry_bytes * frames))
-    by_time = int(BANK_SHARE * left_s // (entry_s * frames))
+    by_time = settings.draws if settings.iterations is not None else int(BANK_SHARE * left_s // (entry_s * frames))
     return max(1, min(settings.draws, by_memory, by_time))
 
 
@@ -163,7 +167,10 @@ def map_regression_scene(
     encoder_path, out = Path(encoder_path), Path(out)
     if settings.height % 8 or settings.width % 8 or settings.height <= 0 or settings.width <= 0:
         raise ExportError(f"input size {settings.width}x{settings.height} must be positive multiples of 8")
-    if not settings.minutes > 0:
+    fixed = settings.iterations is not None
+    if fixed and not settings.iterations > 0:
+        raise BudgetError(f"--iterations must be positive, not {settings.iterations}")
+    if not fixed and not settings.minutes > 0:
         raise BudgetError(f"--minutes must be positive, not {settings.minutes}")
     get_head_preset(settings.head)
     encoder = AlikeCells(load_alike(encoder_path), settings.height, settings.width)
@@ -173,34 +180,34 @@ def map_regression_scene(
     mapping, held = holdout_split(dataset, settings.holdout, settings.holdout_gap)
     if any(f.depth_path is None for f in mapping.frames):
         raise DatasetError(f"{dataset.root}: regression mapping needs depth for every mapping frame")
-    budget_s = settings.minutes * 60.0
+    budget_s = None if fixed else settings.minutes * 60.0
     samples = []
     for done, frame in enumerate(mapping.frames, start=1):
         samples.append(prepare_frame(frame, settings.height, settings.width))
         elapsed = time.perf_counter() - started
-        if done in (2, 10) and elapsed / done * len(mapping.frames) > budget_s:
+        if budget_s is not None and done in (2, 10) and elapsed / done * len(mapping.frames) > budget_s:
             raise BudgetError(
                 f"preparing {len(mapping.frames)} frames takes about {elapsed / done * len(mapping.frames) / 60:.1f}"
                 f" minutes, more than the budget of {settings.minutes:g}; raise --minutes or map fewer frames"
             )
-    left_s = budget_s - (time.perf_counter() - started)
-    entry_s = entry_seconds(encoder, samples[0], settings.seed, device)
-    draws = bank_draws(settings, encoder.dim, len(samples), entry_s, left_s)
+
+    def left_s() -> float | None:
+        return None if budget_s is None else budget_s - (time.perf_counter() - started)
+
+    if fixed:
+        draws = bank_draws(settings, encoder.dim, len(samples), 0.0, 0.0)
+    else:
+        entry_s = entry_seconds(encoder, samples[0], settings.seed, device)
+        draws = bank_draws(settings, encoder.dim, len(samples), entry_s, left_s())
     bank = build_feature_bank(
-        encoder,
-        samples,
-        draws,
-        AugmentConfig(),
-        settings.seed,
-        budget_s - (time.perf_counter() - started),
-        frames_progress,
-        device,
+        encoder, samples, draws, AugmentConfig(), settings.seed, left_s(), frames_progress, device
     )
     torch.manual_seed(settings.seed)
     head = CellHead(encoder.dim, get_head_preset(settings.head))
     head.scene_centre_xyz_m.copy_(torch.from_numpy(bank.scene_centre_xyz_m()).float())
     config = HeadTrainConfig(
-        seconds=budget_s - (time.perf_counter() - started),
+        seconds=left_s(),
+        iterations=settings.iterations,
         batch_size=settings.batch_size,
         lr=settings.lr,
         seed=settings.seed,
@@ -214,7 +221,7 @@ def map_regression_scene(
         "draws": bank.draws,
         "resolution": [settings.height, settings.width],
         "holdout": {"spec": settings.holdout, "gap": settings.holdout_gap, "frames": len(held.frames) if held else 0},
-        "budget_minutes": settings.minutes,
+        "budget_minutes": None if fixed else settings.minutes,
         "bank_seconds": round(bank.seconds, 1),
         "train_seconds": round(result.seconds, 1),
         "train_cpu_seconds": round(result.cpu_seconds, 1),
@@ -228,7 +235,11 @@ def map_regression_scene(
             "platform": platform.platform(),
             "torch": torch.__version__,
         },
-        "config": {k: v for k, v in asdict(settings).items() if k not in ("height", "width", "device")},
+        "config": {
+            k: v
+            for k, v in asdict(settings).items()
+            if k not in ("height", "width", "device") and not (fixed and k == "minutes")
+        },
     }
     contract = build_contract(net, settings, record, training, accuracy if held is None else None)
     image_b1hw = image_tensor(samples[0].image_hw)

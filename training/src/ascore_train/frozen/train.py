@@ -1,13 +1,14 @@
-"""Training the head of a frozen-encoder scene on a feature bank, within a wall-clock budget.
+"""Training the head of a frozen-encoder scene on a feature bank, within a wall-clock budget or a step count.
 
 The loss is the released A-SCoRe code's (train.coordinate_loss: mean L2 over valid cells, 3D, metres), Adam with its
 betas and eps. A head with attention layers trains on whole bank entries (its layers look at all the cells of an
 image); a per-cell MLP trains, as ACE does, on cells drawn from the whole bank (`batch_size` x cells-per-entry of
 them, valid cells only), which decorrelates a batch from any one image. Because a user gives minutes, not
 iterations, the learning rate follows the scaled schedule (train.scaled_lr_at) over the *fraction of the budget*
-spent: lr0 for the first third, then halved at 1/3, 1/2, 2/3 and 5/6. Batches are drawn from generators seeded by
-(seed, iteration). The bank moves to the device once; on CUDA autocast uses bf16 (fp16 with a scaler where bf16 is
-missing), on the CPU bf16 (train._autocast).
+spent: lr0 for the first third, then halved at 1/3, 1/2, 2/3 and 5/6. With a fixed step count instead (`iterations`:
+the same steps and batches on any machine, for tests and comparisons) it runs over the fraction of the steps.
+Batches are drawn from generators seeded by (seed, iteration). The bank moves to the device once; on CUDA autocast
+uses bf16 (fp16 with a scaler where bf16 is missing), on a CPU bf16 where it is native, else fp32 (train._autocast).
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ SCHEDULE_STEPS = 6000
 
 @dataclass
 class HeadTrainConfig:
-    seconds: float  # wall-clock budget for the optimisation loop
+    seconds: float | None  # wall-clock budget for the optimisation loop; None with `iterations`
+    iterations: int | None = None  # exactly this many steps instead of a budget (reproducible across machines)
     batch_size: int = 4
     lr: float = 1e-3
     seed: int = 0
@@ -50,9 +52,17 @@ class HeadTrainResult:
     device: str
 
 
-def budget_lr(elapsed_s: float, budget_s: float, lr0: float) -> float:
-    fraction = min(max(elapsed_s / budget_s, 0.0), 1.0) if budget_s > 0 else 1.0
+def budget_lr(spent: float, budget: float, lr0: float) -> float:
+    """The scaled schedule at `spent` of `budget` (seconds of seconds, or steps of steps)."""
+    fraction = min(max(spent / budget, 0.0), 1.0) if budget > 0 else 1.0
     return scaled_lr_at(int(fraction * SCHEDULE_STEPS), SCHEDULE_STEPS, lr0)
+
+
+def _one_pass_refusal(bank: FeatureBank, shown: int, how: str) -> BudgetError:
+    return BudgetError(
+        f"{how} shows the head {shown} of the {bank.entries} bank entries (frames x draws), less than one pass; "
+        "raise --minutes or --iterations, or use fewer frames or draws"
+    )
 
 
 def train_head(
@@ -61,10 +71,16 @@ def train_head(
     config: HeadTrainConfig,
     progress: Callable[[float, float, int, float, float], None] | None = None,
 ) -> HeadTrainResult:
-    """Trains `head` in place for `config.seconds`; `progress(elapsed_s, seconds, iteration, loss_m, lr)` after
-    each step.
+    """Trains `head` in place for `config.seconds` or `config.iterations` steps; `progress(done, total, iteration,
+    loss_m, lr)` after each step, with done and total in seconds (a budget) or steps (`iterations`).
     The scene centre must already be set. The head is left in eval mode on the CPU. A budget that, at the speed
-    of PROBE_ITERATIONS steps after the first, cannot show every bank entry once is refused (BudgetError)."""
+    of PROBE_ITERATIONS steps after the first, cannot show every bank entry once is refused (BudgetError), and so
+    is a step count that cannot."""
+    fixed = config.iterations is not None
+    if fixed == (config.seconds is not None):
+        raise ValueError("HeadTrainConfig takes seconds or iterations, one of them")
+    if fixed and config.iterations * config.batch_size < bank.entries:
+        raise _one_pass_refusal(bank, config.iterations * config.batch_size, f"{config.iterations} steps")
     device = _device(config.device)
     autocast_dtype, needs_scaler = _autocast(device, config.precision)
     head.to(device).train()
@@ -78,8 +94,13 @@ def train_head(
     cells_per_batch = config.batch_size * valid_en.shape[1]
     started_wall, started_cpu = time.perf_counter(), time.process_time()
     iteration, last_loss, recent = 0, None, []
-    while (elapsed := time.perf_counter() - started_wall) < config.seconds:
-        lr = budget_lr(elapsed, config.seconds, config.lr)
+    total = config.iterations if fixed else config.seconds
+
+    def spent() -> float:
+        return iteration if fixed else time.perf_counter() - started_wall
+
+    while spent() < total:
+        lr = budget_lr(spent(), total, config.lr)
         for group in optimizer.param_groups:
             group["lr"] = lr
         rng = np.random.default_rng([config.seed, iteration])
@@ -88,7 +109,7 @@ def train_head(
             pick = torch.from_numpy(rng.integers(0, len(valid_cells), size=cells_per_batch)).to(device)
             entry, cell = valid_cells[pick, 0], valid_cells[pick, 1]
             # Shaped as batch_size rows of cells: the MLP is per cell, and oneDNN's 1x1 convolutions run a
-            # [4, C, 1200] batch 2.7x faster than [1, C, 4800] (one thread, bf16).
+            # [4, C, 1200] batch 2.7x faster than [1, C, 4800] (one thread, bf16 with AMX).
             shape = (config.batch_size, valid_en.shape[1], -1)
             features_bcn = features_enc[entry, cell].reshape(shape).transpose(1, 2).contiguous().float()
             target_b3n = coords_e3n[entry, :, cell].reshape(shape).transpose(1, 2).contiguous()
@@ -107,24 +128,19 @@ def train_head(
         iteration += 1
         if iteration == 1:
             first_step_done = time.perf_counter()  # the first step carries one-time set-up (kernels, allocations)
-        elif iteration == 1 + PROBE_ITERATIONS:
+        elif iteration == 1 + PROBE_ITERATIONS and not fixed:
             now = time.perf_counter()
             step_s = (now - first_step_done) / PROBE_ITERATIONS
             reachable = (iteration + int((config.seconds - (now - started_wall)) / step_s)) * config.batch_size
             if reachable < bank.entries:  # per cell: batch_size entries' worth of cells per step
-                raise BudgetError(
-                    f"{config.seconds:.0f} s of training at {step_s:.2f} s per step shows the head {reachable} of the "
-                    f"{bank.entries} bank entries (frames x draws), less than one pass; raise --minutes"
-                )
+                how = f"{config.seconds:.0f} s of training at {step_s:.2f} s per step"
+                raise _one_pass_refusal(bank, reachable, how)
         last_loss = float(loss.detach())
         recent = (recent + [errors.detach().float().cpu()])[-50:]
         if progress is not None:
-            progress(time.perf_counter() - started_wall, config.seconds, iteration, last_loss, lr)
+            progress(spent(), total, iteration, last_loss, lr)
     if iteration * config.batch_size < bank.entries:  # a budget over before the speed could even be measured
-        raise BudgetError(
-            f"{config.seconds:.1f} s of training showed the head {iteration * config.batch_size} of the "
-            f"{bank.entries} bank entries (frames x draws), less than one pass; raise --minutes"
-        )
+        raise _one_pass_refusal(bank, iteration * config.batch_size, f"{config.seconds:.1f} s of training")
     head.cpu().eval()
     cells = torch.cat(recent) if recent else torch.empty(0)
     return HeadTrainResult(
