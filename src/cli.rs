@@ -31,16 +31,18 @@ enum Command {
         /// TOML configuration file (keys as in the README's table).
         #[arg(long, env = "ASCORE_CONFIG")]
         config: Option<PathBuf>,
-        /// Listen address, ADDR:PORT (default 127.0.0.1:8080).
+        /// Listen address, ADDR:PORT (default 127.0.0.1:8080) [env: ASCORE_LISTEN].
         #[arg(long)]
         listen: Option<String>,
-        /// Scene directory (default models/).
+        /// Scene directory (default: $XDG_DATA_HOME/ascore/scenes or ~/.local/share/ascore/scenes, created on first
+        /// start with the bundled demo scenes) [env: ASCORE_SCENES].
         #[arg(long)]
         scenes: Option<PathBuf>,
-        /// Concurrent pipeline runs (default: CPU cores).
+        /// Concurrent pipeline runs (default: CPU cores) [env: ASCORE_WORKERS].
         #[arg(long)]
         workers: Option<usize>,
-        /// Inference runtime: tract (default) or ort (a build with `--features ort`).
+        /// Inference runtime: tract (default) or ort (a build with `--features ort`) [env:
+        /// ASCORE_INFERENCE_BACKEND].
         #[arg(long)]
         backend: Option<String>,
     },

@@ -197,6 +197,9 @@ pub struct ServeConfig {
     pub listen: SocketAddr,
     /// Scene directory.
     pub scenes_dir: PathBuf,
+    /// Whether `scenes_dir` is the default folder, which a first start creates holding the bundled demo scenes
+    /// ([`crate::scene::bundled`]); a folder the user names is never seeded.
+    pub seed_bundled_scenes: bool,
     /// Management token; `None` refuses management.
     pub admin_token: Option<String>,
     /// Query token; `None` leaves queries open.
@@ -349,7 +352,11 @@ impl ServeConfig {
         }
         Ok(Self {
             listen,
-            scenes_dir: raw.scenes.unwrap_or_else(|| PathBuf::from("models")),
+            seed_bundled_scenes: raw.scenes.is_none(),
+            scenes_dir: match raw.scenes {
+                Some(dir) => dir,
+                None => crate::scene::bundled::default_scenes_dir(|key| std::env::var_os(key))?,
+            },
             admin_token: token(raw.admin_token, "admin_token (ASCORE_ADMIN_TOKEN)")?,
             query_token: token(raw.query_token, "query_token (ASCORE_QUERY_TOKEN)")?,
             workers,
@@ -440,6 +447,7 @@ mod tests {
         assert_eq!(config.listen.to_string(), "0.0.0.0:9000");
         assert_eq!((config.workers, config.queue_depth), (4, 5));
         assert_eq!(config.scenes_dir, PathBuf::from("scenes"));
+        assert!(!config.seed_bundled_scenes, "a folder the user names is not seeded");
         assert_eq!(config.admin_token, None);
         assert_eq!(config.pipeline.solver.min_inliers, 10);
         assert_eq!(config.inference.kind, BackendKind::Tract);

@@ -13,6 +13,10 @@ use crate::localize::Localization;
 /// Pipeline stages timed per query (the `stage` label).
 pub const STAGES: [&str; 5] = ["decode", "preprocess", "inference", "ransac", "total"];
 
+/// Why a query was not localized (the `reason` label): the answer's `reason.code` values.
+pub const NOT_LOCALIZED_REASONS: [&str; 5] =
+    ["no_valid_coordinates", "too_few_correspondences", "no_hypothesis", "too_few_inliers", "low_confidence"];
+
 /// Latency buckets in seconds: 1 ms to 10 s.
 const LATENCY_BUCKETS_S: [f64; 14] =
     [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 7.5, 10.0];
@@ -27,6 +31,11 @@ pub struct Metrics {
     pub localize_total: IntCounterVec,
     /// `ascore_localize_inlier_ratio{scene}` of localized queries.
     pub inlier_ratio: HistogramVec,
+    /// `ascore_localize_confidence{scene}`: the answer's confidence, of every answered query (a refused pose
+    /// counts with its confidence, the others with 0).
+    pub confidence: HistogramVec,
+    /// `ascore_localize_not_localized_total{scene, reason}`: why queries were not localized.
+    pub not_localized_total: IntCounterVec,
     /// `ascore_http_errors_total{code}`: problem responses by stable code.
     pub errors_total: IntCounterVec,
     /// `ascore_scene_operations_total{operation, outcome}`; operation `register`, `replace`, `delete`.
@@ -84,6 +93,27 @@ impl Metrics {
                         &["scene"],
                     )?,
                 ),
+                confidence: registered(
+                    &registry,
+                    HistogramVec::new(
+                        HistogramOpts::new(
+                            "ascore_localize_confidence",
+                            "Confidence of answered queries (probability of 10 cm / 5 deg).",
+                        )
+                        .buckets(vec![0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0]),
+                        &["scene"],
+                    )?,
+                ),
+                not_localized_total: registered(
+                    &registry,
+                    IntCounterVec::new(
+                        Opts::new(
+                            "ascore_localize_not_localized_total",
+                            "Queries answered without a pose, by scene and reason.",
+                        ),
+                        &["scene", "reason"],
+                    )?,
+                ),
                 errors_total: registered(
                     &registry,
                     IntCounterVec::new(
@@ -134,6 +164,10 @@ impl Metrics {
         if answer.localized {
             self.inlier_ratio.with_label_values(&[answer.scene.as_str()]).observe(answer.inlier_ratio);
         }
+        self.confidence.with_label_values(&[answer.scene.as_str()]).observe(answer.confidence);
+        if let Some(reason) = &answer.reason {
+            self.not_localized_total.with_label_values(&[answer.scene.as_str(), reason.code.as_str()]).inc();
+        }
     }
 
     /// Drops every series labelled with a deleted scene, so labels stay bounded by the registered scenes.
@@ -146,6 +180,10 @@ impl Metrics {
             let _ = self.localize_total.remove_label_values(&[scene, outcome]);
         }
         let _ = self.inlier_ratio.remove_label_values(&[scene]);
+        let _ = self.confidence.remove_label_values(&[scene]);
+        for reason in NOT_LOCALIZED_REASONS {
+            let _ = self.not_localized_total.remove_label_values(&[scene, reason]);
+        }
     }
 
     /// The text exposition format.

@@ -4,9 +4,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Build outputs outside the clone survive between CI runs on the same machine (a clean build of the
-# dependencies is the slowest step); override with CARGO_TARGET_DIR.
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/ascore/target}"
+# One build for the README's two commands: `cargo run --release -- serve` builds into ./target, and so does this
+# script (the release binary is the same build). Where ./target does not exist yet (a fresh clone, as CI's every
+# run) it becomes a link to ~/.cache/ascore/target, so that build outputs outlive the clone (a clean build of the
+# dependencies is the slowest step) and either command reuses them. Override with CARGO_TARGET_DIR.
+if [ -z "${CARGO_TARGET_DIR:-}" ]; then
+  if [ ! -e target ] && [ ! -L target ]; then
+    mkdir -p "$HOME/.cache/ascore/target"
+    ln -s "$HOME/.cache/ascore/target" target
+  fi
+  export CARGO_TARGET_DIR="$PWD/target"
+fi
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 
 # Python tooling (ruff now; pytest and the trainer later) lives in a virtual environment that this script
@@ -32,8 +40,8 @@ if [ -z "${ORT_DYLIB_PATH:-}" ]; then
   export ORT_DYLIB_PATH
 fi
 echo "== ruff"
-"$venv/bin/ruff" check --line-length 120 benches
-"$venv/bin/ruff" format --check --line-length 120 benches
+"$venv/bin/ruff" check --line-length 120 benches tests
+"$venv/bin/ruff" format --check --line-length 120 benches tests
 "$venv/bin/ruff" check --line-length 120 training
 "$venv/bin/ruff" format --check --line-length 120 training
 echo "== pytest (training)"
@@ -52,14 +60,16 @@ export ASCORE_LOOKUP_TRAINER_EVAL="$lookup_dir/redkitchen-lookup.trainer-eval.js
 "$venv/bin/ascore-train" evaluate --model "$ASCORE_LOOKUP_SCENE" --dataset ../shared/data/7scenes-redkitchen \
   --split all --frames 60-67,260-267,460-467,660-667,860-867 --json "$ASCORE_LOOKUP_TRAINER_EVAL" --threads 2 \
   >/dev/null
-# The regression scene: 120 mapping frames (0-39, 400-439, 800-839), a short budget, evaluated by map itself on
-# the held-out 60-79, 460-479, 860-879 (--json); --min-accuracy 0 because a test build is not a product build.
+# The regression scene: 120 mapping frames (0-39, 400-439, 800-839), 500 steps, evaluated by map itself on the
+# held-out 60-79, 460-479, 860-879 (--json); --min-accuracy 0 because a test build is not a product build (it places
+# them at about 38 cm). A step count, not --minutes: a time budget gives a slower CPU a worse scene (CI's was
+# 36 cm with 2 minutes), a step count the same training everywhere (3.5 minutes on one AVX2 core).
 # One torch thread: two threads on a CPU that other work shares wait in OpenMP (1 s per step instead of 0.1).
 export ASCORE_FROZEN_SCENE="$lookup_dir/redkitchen-frozen.onnx"
 export ASCORE_FROZEN_TRAINER_EVAL="$lookup_dir/redkitchen-frozen.trainer-eval.json"
 "$venv/bin/ascore-train" map --dataset ../shared/data/7scenes-redkitchen --frames 0-99,400-499,800-899 \
   --holdout 60-79,460-479,860-879 --holdout-gap 20 --encoder ../shared/pretrained/alike/alike-n.pth \
-  --minutes 2 --draws 4 --min-accuracy 0 --out "$ASCORE_FROZEN_SCENE" --json "$ASCORE_FROZEN_TRAINER_EVAL" \
+  --iterations 500 --draws 4 --min-accuracy 0 --out "$ASCORE_FROZEN_SCENE" --json "$ASCORE_FROZEN_TRAINER_EVAL" \
   --threads 1
 
 echo "== cargo fmt --check"
@@ -72,3 +82,13 @@ echo "== cargo test (with the ONNX Runtime backend)"
 cargo test --locked --features ort --lib --bins --tests
 echo "== cargo build --release (the Dockerfile's build step)"
 cargo build --locked --release --bin ascore
+
+echo "== the Grafana dashboard against a real Prometheus (issue 14)"
+# Debian's prometheus package, installed here when missing (a package registry is the one network CI has).
+if ! command -v prometheus >/dev/null; then
+  sudo_="$( [ "$(id -u)" = 0 ] || echo sudo )"
+  $sudo_ apt-get -qq update
+  DEBIAN_FRONTEND=noninteractive $sudo_ apt-get -qq install -y --no-install-recommends prometheus >/dev/null
+fi
+"$venv/bin/python" tests/prometheus_check.py --ascore "$CARGO_TARGET_DIR/release/ascore" \
+  --prometheus "$(command -v prometheus)"

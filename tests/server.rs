@@ -5,6 +5,7 @@
 use std::io::Read;
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
@@ -776,6 +777,7 @@ fn metrics_follow_prometheus_conventions_and_scene_labels_go_with_the_scene() {
         "ascore_compute_queue_depth 0",
         "# TYPE ascore_localize_requests_total counter",
         "# TYPE ascore_localize_inlier_ratio histogram",
+        "ascore_localize_confidence_count{scene=\"kitchen\"} 1",
         "ascore_scene_operations_total{operation=\"register\",outcome=\"ok\"} 1",
     ] {
         assert!(metrics.contains(name), "{name}\n{metrics}");
@@ -959,4 +961,59 @@ fn an_inference_runtime_that_cannot_start_stops_the_server_instead_of_serving_no
     let error = AppState::open(config).expect_err("no ONNX Runtime library there");
     assert_eq!(error.code(), "invalid_config");
     assert!(error.to_string().contains("/nonexistent/libonnxruntime.so"), "{error}");
+}
+
+/// Issue 20: the default scenes folder was `models/` in the checkout, so a PUT over the demo or a DELETE of it
+/// rewrote or deleted a tracked file. The default folder is now in the user's data directory, seeded with the
+/// bundled scenes on first start and never again.
+#[test]
+fn put_and_delete_over_the_bundled_demo_on_the_default_folder_leave_the_checkout_unchanged() {
+    let data = tempfile::tempdir().expect("tempdir");
+    let env = [("XDG_DATA_HOME", data.path().to_str().expect("utf-8 path"))];
+    let folder = data.path().join("ascore/scenes");
+    let checkout =
+        |file: &str| std::fs::read(manifest_dir().join("models").join(file)).expect("bundled scene");
+    let (dense, sparse) = (checkout("redkitchen.onnx"), checkout("redkitchen-sparse.onnx"));
+    let client = http_client();
+    let scene_ids = |server: &ServerProcess| -> Vec<String> {
+        let listed: Value = client.get(server.url("/v1/scenes")).send().expect("GET").json().expect("JSON");
+        listed["scenes"]
+            .as_array()
+            .expect("scenes")
+            .iter()
+            .map(|s| s["id"].as_str().expect("id").to_owned())
+            .collect()
+    };
+    let server = ServerProcess::start_on_default_scenes(&env);
+    assert_eq!(scene_ids(&server), ["redkitchen", "redkitchen-sparse"]);
+    assert!(server.log().contains("the bundled demo scenes copied in"), "{}", server.log());
+    let replacement = shifted_model([0.1, 0.0, 0.0]);
+    let put = client
+        .put(server.url("/v1/scenes/redkitchen"))
+        .bearer_auth(ADMIN_TOKEN)
+        .header("content-type", "application/octet-stream")
+        .body(replacement.clone())
+        .send()
+        .expect("PUT");
+    assert_eq!(put.status(), 200);
+    let delete = client
+        .delete(server.url("/v1/scenes/redkitchen-sparse"))
+        .bearer_auth(ADMIN_TOKEN)
+        .send()
+        .expect("DELETE");
+    assert_eq!(delete.status(), 204);
+    drop(server);
+    // The checkout is as committed; the changes are in the data folder.
+    assert_eq!((checkout("redkitchen.onnx"), checkout("redkitchen-sparse.onnx")), (dense, sparse));
+    let git = Command::new("git")
+        .args(["status", "--porcelain", "--", "models"])
+        .current_dir(manifest_dir())
+        .output()
+        .expect("git status");
+    assert!(git.status.success() && git.stdout.is_empty(), "{}", String::from_utf8_lossy(&git.stdout));
+    assert_eq!(std::fs::read(folder.join("redkitchen.onnx")).expect("replaced scene"), replacement);
+    assert!(!folder.join("redkitchen-sparse.onnx").exists());
+    // A restart keeps the user's state: the deleted demo does not come back.
+    let server = ServerProcess::start_on_default_scenes(&env);
+    assert_eq!(scene_ids(&server), ["redkitchen"]);
 }

@@ -59,6 +59,12 @@ impl AppState {
         if config.inference.kind == crate::model::BackendKind::Tract {
             crate::model::set_inference_threads(config.inference.threads);
         }
+        if config.seed_bundled_scenes {
+            let seeded = crate::scene::bundled::seed_new_folder(&config.scenes_dir)?;
+            if !seeded.is_empty() {
+                tracing::info!(folder = %config.scenes_dir.display(), scenes = ?seeded, "new scenes folder: the bundled demo scenes copied in");
+            }
+        }
         let store = SceneStore::open(&config.scenes_dir)?;
         let (registry, failures) = SceneRegistry::open(store, config.inference.clone())?;
         // A scene that does not load is skipped, but a runtime that cannot start (no ONNX Runtime library, no

@@ -62,10 +62,23 @@ pub struct ServerProcess {
 impl ServerProcess {
     /// Starts `ascore serve` on 127.0.0.1:0 over `scenes` with the admin token and `env` (`ASCORE_*` settings).
     pub fn start(scenes: &Path, env: &[(&str, &str)]) -> Self {
+        Self::spawn(Some(scenes), env)
+    }
+
+    /// Starts it on its default scenes folder (no `--scenes`), in the checkout, with `env`.
+    pub fn start_on_default_scenes(env: &[(&str, &str)]) -> Self {
+        Self::spawn(None, env)
+    }
+
+    fn spawn(scenes: Option<&Path>, env: &[(&str, &str)]) -> Self {
         let mut command = Command::new(env!("CARGO_BIN_EXE_ascore"));
+        command.args(["serve", "--listen", "127.0.0.1:0"]);
+        if let Some(scenes) = scenes {
+            command.arg("--scenes").arg(scenes);
+        }
         command
-            .args(["serve", "--listen", "127.0.0.1:0", "--scenes"])
-            .arg(scenes)
+            .current_dir(manifest_dir())
+            .env_remove("ASCORE_SCENES")
             .env("ASCORE_ADMIN_TOKEN", ADMIN_TOKEN)
             .env("ASCORE_LOG", "info")
             .env_remove("NO_COLOR")
