@@ -1,5 +1,5 @@
 # A Prometheus data source for the ascore dashboard: copy into Grafana's provisioning/datasources/ folder and set
-# `url` to the Prometheus that scrapes the servers' /metrics (benches/../tests/prometheus.yml shows a scrape job).
+# `url` to the Prometheus that scrapes the servers' /metrics (tests/prometheus_check.py writes such a scrape job).
 apiVersion: 1
 datasources:
   - name: Prometheus
