@@ -190,16 +190,24 @@ impl RawConfig {
     }
 }
 
+/// Where the server keeps its scenes (`scenes`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ScenesFolder {
+    /// A folder the user named: served as it is, never seeded.
+    Named(PathBuf),
+    /// The default folder in the user's data directory, found when the server opens it (so that commands
+    /// without a scenes folder never need one) and created on first start with the bundled demo scenes
+    /// ([`crate::scene::bundled`]).
+    Default,
+}
+
 /// The validated server configuration.
 #[derive(Debug, Clone)]
 pub struct ServeConfig {
     /// Listen address.
     pub listen: SocketAddr,
-    /// Scene directory.
-    pub scenes_dir: PathBuf,
-    /// Whether `scenes_dir` is the default folder, which a first start creates holding the bundled demo scenes
-    /// ([`crate::scene::bundled`]); a folder the user names is never seeded.
-    pub seed_bundled_scenes: bool,
+    /// Where the scenes are kept.
+    pub scenes: ScenesFolder,
     /// Management token; `None` refuses management.
     pub admin_token: Option<String>,
     /// Query token; `None` leaves queries open.
@@ -352,11 +360,7 @@ impl ServeConfig {
         }
         Ok(Self {
             listen,
-            seed_bundled_scenes: raw.scenes.is_none(),
-            scenes_dir: match raw.scenes {
-                Some(dir) => dir,
-                None => crate::scene::bundled::default_scenes_dir(|key| std::env::var_os(key))?,
-            },
+            scenes: raw.scenes.map_or(ScenesFolder::Default, ScenesFolder::Named),
             admin_token: token(raw.admin_token, "admin_token (ASCORE_ADMIN_TOKEN)")?,
             query_token: token(raw.query_token, "query_token (ASCORE_QUERY_TOKEN)")?,
             workers,
@@ -446,8 +450,7 @@ mod tests {
         let config = ServeConfig::from_raw(file.overridden_by(env).overridden_by(flags)).expect("valid");
         assert_eq!(config.listen.to_string(), "0.0.0.0:9000");
         assert_eq!((config.workers, config.queue_depth), (4, 5));
-        assert_eq!(config.scenes_dir, PathBuf::from("scenes"));
-        assert!(!config.seed_bundled_scenes, "a folder the user names is not seeded");
+        assert_eq!(config.scenes, ScenesFolder::Named(PathBuf::from("scenes")));
         assert_eq!(config.admin_token, None);
         assert_eq!(config.pipeline.solver.min_inliers, 10);
         assert_eq!(config.inference.kind, BackendKind::Tract);

@@ -182,3 +182,34 @@ fn bench_inference_times_dense_and_sparse_scenes() {
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("invalid_config"));
 }
+
+/// Without a home (a service with no HOME or XDG_DATA_HOME) `localize` needs no scenes folder and works, and
+/// `serve` on the default folder stops with a configuration error that names the setting to use instead.
+#[test]
+fn without_a_home_localize_works_and_serve_names_the_scenes_setting() {
+    let model = manifest_dir().join("models/redkitchen.onnx");
+    let image = frames_dir().join("frame-000460.color.jpg");
+    let homeless = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_ascore"))
+            .args(args)
+            .env_remove("HOME")
+            .env_remove("XDG_DATA_HOME")
+            .env_remove("ASCORE_SCENES")
+            .output()
+            .expect("run ascore")
+    };
+    let localized = homeless(&[
+        "localize",
+        "--scene",
+        path(&model),
+        "--image",
+        path(&image),
+        "--intrinsics",
+        "525,525,320,240",
+    ]);
+    assert!(localized.status.success(), "{}", String::from_utf8_lossy(&localized.stderr));
+    let served = homeless(&["serve", "--listen", "127.0.0.1:0"]);
+    let stderr = String::from_utf8_lossy(&served.stderr);
+    assert!(!served.status.success(), "{stderr}");
+    assert!(stderr.contains("invalid_config") && stderr.contains("ASCORE_SCENES"), "{stderr}");
+}

@@ -25,9 +25,9 @@ use axum::routing::{get, post};
 
 use crate::Error;
 use crate::compute::{ComputePool, GaugeGuard};
-use crate::config::ServeConfig;
+use crate::config::{ScenesFolder, ServeConfig};
 use crate::metrics::Metrics;
-use crate::scene::{SceneRegistry, SceneStore};
+use crate::scene::{SceneRegistry, SceneStore, bundled};
 use problem::{ErrorCode, Problem};
 use tokio::sync::Semaphore;
 
@@ -59,13 +59,18 @@ impl AppState {
         if config.inference.kind == crate::model::BackendKind::Tract {
             crate::model::set_inference_threads(config.inference.threads);
         }
-        if config.seed_bundled_scenes {
-            let seeded = crate::scene::bundled::seed_new_folder(&config.scenes_dir)?;
-            if !seeded.is_empty() {
-                tracing::info!(folder = %config.scenes_dir.display(), scenes = ?seeded, "new scenes folder: the bundled demo scenes copied in");
+        let scenes_dir = match &config.scenes {
+            ScenesFolder::Named(dir) => dir.clone(),
+            ScenesFolder::Default => {
+                let dir = bundled::default_scenes_dir(|key| std::env::var_os(key))?;
+                let seeded = bundled::seed_new_folder(&dir)?;
+                if !seeded.is_empty() {
+                    tracing::info!(folder = %dir.display(), scenes = ?seeded, "new scenes folder: the bundled demo scenes copied in");
+                }
+                dir
             }
-        }
-        let store = SceneStore::open(&config.scenes_dir)?;
+        };
+        let store = SceneStore::open(scenes_dir)?;
         let (registry, failures) = SceneRegistry::open(store, config.inference.clone())?;
         // A scene that does not load is skipped, but a runtime that cannot start (no ONNX Runtime library, no
         // CUDA provider) would fail every scene: that stops the server instead of serving nothing.

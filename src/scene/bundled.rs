@@ -20,7 +20,7 @@ pub const BUNDLED_SCENES: &[(&str, &[u8])] = &[
 
 /// The default scenes folder: `$XDG_DATA_HOME/ascore/scenes`, else `$HOME/.local/share/ascore/scenes` (the XDG
 /// base directory rule; a relative `XDG_DATA_HOME` is ignored, as the specification says). `var` reads the
-/// environment.
+/// environment. Neither set (a service without a home) is a configuration error naming the setting to use.
 pub fn default_scenes_dir(var: impl Fn(&str) -> Option<OsString>) -> Result<PathBuf, Error> {
     let absolute = |key: &str| var(key).map(PathBuf::from).filter(|p| p.is_absolute());
     let data_home =

@@ -12,6 +12,7 @@ from ascore_train.detector import (
     normalise_image,
     select_keypoints,
 )
+from ascore_train.export import legacy_onnx_export
 
 from .conftest import shared_root
 
@@ -75,15 +76,7 @@ def test_detector_exports_to_onnx_and_matches_on_a_real_frame(tmp_path):
     detector = HarrisDetector(DetectorConfig()).eval()
     path = tmp_path / "harris.onnx"
     input_b1hw = normalise_image(image)
-    torch.onnx.export(
-        detector,
-        (input_b1hw,),
-        str(path),
-        input_names=["image"],
-        output_names=["scores"],
-        opset_version=17,
-        dynamo=False,
-    )
+    legacy_onnx_export(detector, (input_b1hw,), path, ["image"], ["scores"])
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     onnx_scores = session.run(None, {"image": input_b1hw.numpy()})[0]
     with torch.no_grad():

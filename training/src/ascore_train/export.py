@@ -90,6 +90,35 @@ def check_export_size(height: int, width: int) -> None:
         raise ExportError(f"input size {width}x{height} must be positive multiples of {AScoreNet.stride}")
 
 
+def legacy_onnx_export(
+    graph: torch.nn.Module,
+    inputs: tuple[torch.Tensor, ...],
+    path: str | Path,
+    input_names: list[str],
+    output_names: list[str],
+) -> None:
+    """`graph` traced at the inputs' shapes to ONNX at opset OPSET with PyTorch's TorchScript-based exporter.
+
+    That exporter is deprecated since PyTorch 2.9 and chosen on purpose: the torch.export-based one needs
+    onnxscript (stack-notes), and every golden tensor and parity test was made with this one. pyproject.toml
+    caps torch below the first release not tested here, so that the exporter cannot disappear under a user; the
+    move to the new exporter is its own change, checked against the same golden files."""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        # Slices with a step (the lookup encoder's cell-centre pixels) are exported as Slice nodes, not folded.
+        warnings.filterwarnings("ignore", message="Constant folding - Only steps=1")
+        torch.onnx.export(
+            graph,
+            inputs,
+            str(path),
+            input_names=input_names,
+            output_names=output_names,
+            opset_version=OPSET,
+            dynamo=False,
+            do_constant_folding=True,
+        )
+
+
 def export_graph(
     model: torch.nn.Module,
     graph: torch.nn.Module,
@@ -108,21 +137,7 @@ def export_graph(
     for module in previous:
         module.impl = "matmul"
     try:
-        with torch.no_grad(), warnings.catch_warnings():
-            # The legacy exporter is chosen on purpose (stack-notes: the dynamo one needs onnxscript).
-            warnings.simplefilter("ignore", DeprecationWarning)
-            # Slices with a step (the lookup encoder's cell-centre pixels) are exported as Slice nodes, not folded.
-            warnings.filterwarnings("ignore", message="Constant folding - Only steps=1")
-            torch.onnx.export(
-                graph,
-                inputs,
-                str(path),
-                input_names=input_names,
-                output_names=output_names,
-                opset_version=OPSET,
-                dynamo=False,
-                do_constant_folding=True,
-            )
+        legacy_onnx_export(graph, inputs, path, input_names, output_names)
     finally:
         for module, impl in previous.items():
             module.impl = impl
