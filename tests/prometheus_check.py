@@ -15,6 +15,7 @@ import argparse
 import io
 import json
 import shutil
+import socket
 import subprocess
 import sys
 import tempfile
@@ -96,8 +97,6 @@ def start_prometheus(binary: Path, work: Path, target: str) -> tuple[subprocess.
 
 
 def free_port() -> int:
-    import socket
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]

@@ -342,8 +342,9 @@ def _map_regression(args) -> int:
             bar.set_postfix(it=iteration, loss=f"{loss_m:.3f}m", lr=f"{lr:.1e}", refresh=False)
         elif done >= state["next_line"] * total:
             state["next_line"] += 0.1
+            eta = f", ETA {max(total - done, 0.0):.0f} s" if unit == "s" else ""
             print(
-                f"map: train {done:.0f}/{total:.0f} {unit}, {iteration} it, loss {loss_m:.3f} m, lr {lr:.1e}",
+                f"map: train {done:.0f}/{total:.0f} {unit}, {iteration} it, loss {loss_m:.3f} m, lr {lr:.1e}{eta}",
                 file=sys.stderr,
                 flush=True,
             )

@@ -135,14 +135,17 @@ def build_contract(
     return json.loads(json.dumps(contract))
 
 
-def bank_draws(settings: RegressionSettings, encoder_dim: int, frames: int, entry_s: float, left_s: float) -> int:
+def bank_draws(
+    settings: RegressionSettings, encoder_dim: int, frames: int, entry_s: float | None, left_s: float | None
+) -> int:
     """`settings.draws`, or fewer so that the bank fits `max_bank_mb` and, at `entry_s` seconds per encoded entry,
-    BANK_SHARE of the `left_s` seconds of budget (not with `settings.iterations`); at least 1 (the frames)."""
+    BANK_SHARE of the `left_s` seconds of budget (no time cap when `left_s` is None: a step count, no budget); at
+    least 1 (the frames themselves)."""
     cells = (settings.height // 8) * (settings.width // 8)
     entry_bytes = cells * (encoder_dim * 2 + 3 * 4 + 1)
     frames = max(frames, 1)
     by_memory = int(settings.max_bank_mb * 1e6 // (entry_bytes * frames))
-    by_time = settings.draws if settings.iterations is not None else int(BANK_SHARE * left_s // (entry_s * frames))
+    by_time = settings.draws if left_s is None else int(BANK_SHARE * left_s // (entry_s * frames))
     return max(1, min(settings.draws, by_memory, by_time))
 
 
@@ -194,11 +197,8 @@ def map_regression_scene(
     def left_s() -> float | None:
         return None if budget_s is None else budget_s - (time.perf_counter() - started)
 
-    if fixed:
-        draws = bank_draws(settings, encoder.dim, len(samples), 0.0, 0.0)
-    else:
-        entry_s = entry_seconds(encoder, samples[0], settings.seed, device)
-        draws = bank_draws(settings, encoder.dim, len(samples), entry_s, left_s())
+    entry_s = None if fixed else entry_seconds(encoder, samples[0], settings.seed, device)
+    draws = bank_draws(settings, encoder.dim, len(samples), entry_s, left_s())
     bank = build_feature_bank(
         encoder, samples, draws, AugmentConfig(), settings.seed, left_s(), frames_progress, device
     )
