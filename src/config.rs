@@ -91,6 +91,9 @@ pub struct RawConfig {
     pub max_body_reads: Option<usize>,
     /// Scene uploads being received or built at once (default 1); beyond, 503.
     pub max_concurrent_uploads: Option<usize>,
+    /// Last answers kept in memory per scene for the status page (default 100, at most 10 000; 0: none, so no
+    /// camera position is held).
+    pub recent_answers: Option<usize>,
 }
 
 impl RawConfig {
@@ -147,6 +150,7 @@ impl RawConfig {
             max_requests_per_client: parsed(&get, "ASCORE_MAX_REQUESTS_PER_CLIENT")?,
             max_body_reads: parsed(&get, "ASCORE_MAX_BODY_READS")?,
             max_concurrent_uploads: parsed(&get, "ASCORE_MAX_CONCURRENT_UPLOADS")?,
+            recent_answers: parsed(&get, "ASCORE_RECENT_ANSWERS")?,
         })
     }
 
@@ -186,6 +190,7 @@ impl RawConfig {
             max_requests_per_client: over.max_requests_per_client.or(self.max_requests_per_client),
             max_body_reads: over.max_body_reads.or(self.max_body_reads),
             max_concurrent_uploads: over.max_concurrent_uploads.or(self.max_concurrent_uploads),
+            recent_answers: over.recent_answers.or(self.recent_answers),
         }
     }
 }
@@ -232,6 +237,8 @@ pub struct ServeConfig {
     pub metrics_token: Option<String>,
     /// Connection and body bounds against slow or greedy clients.
     pub transport: TransportLimits,
+    /// Last answers kept per scene for the status page (0: none).
+    pub recent_answers: usize,
 }
 
 /// Bounds that keep slow, stalled or greedy clients from holding the server (issue 18). Defaults in
@@ -280,6 +287,10 @@ impl Default for TransportLimits {
 /// another scene (7-Scenes Stairs) at most 0.015; 15 of its 200 held-out RedKitchen frames are below 0.04, none of
 /// them within 10 cm / 5 deg, and the held-out poses within 10 cm / 5 deg got at least 0.18 (RELIABILITY.md).
 pub const DEFAULT_MIN_CONFIDENCE: f64 = 0.04;
+
+/// Answers the status page keeps per scene: enough for stable percentiles (the p99 of 100 is the second
+/// slowest), few enough that the view from above shows recent traffic rather than a day's.
+pub const DEFAULT_RECENT_ANSWERS: usize = 100;
 
 fn token(value: Option<String>, name: &str) -> Result<Option<String>, Error> {
     match value {
@@ -432,6 +443,15 @@ impl ServeConfig {
                     raw.max_concurrent_uploads.unwrap_or(defaults.max_concurrent_uploads),
                     "max_concurrent_uploads",
                 )?,
+            },
+            recent_answers: match raw.recent_answers.unwrap_or(DEFAULT_RECENT_ANSWERS) {
+                n if n <= crate::status::MAX_RECENT_ANSWERS => n,
+                n => {
+                    return Err(Error::Config(format!(
+                        "recent_answers must be at most {}, got {n}",
+                        crate::status::MAX_RECENT_ANSWERS
+                    )));
+                }
             },
         })
     }

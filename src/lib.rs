@@ -3,7 +3,7 @@
 //! Dependencies point one way: [`geometry`] (cameras, poses, PnP-RANSAC) knows only nalgebra; [`model`] knows
 //! tract and the ONNX contract; [`scene`] stores and registers models; [`localize`] is the one pipeline every
 //! entry point calls; [`api`] is the only code that knows axum. [`compute`] bounds CPU work, [`metrics`] and
-//! [`config`] hold names and settings, [`Error`] the stable error codes. [`cli`] and [`bench`] are entry points.
+//! [`config`] hold names and settings, [`status`] the status page's recent answers, [`Error`] the stable error codes. [`cli`] and [`bench`] are entry points.
 
 pub mod api;
 pub mod bench;
@@ -18,5 +18,6 @@ pub mod localize;
 pub mod metrics;
 pub mod model;
 pub mod scene;
+pub mod status;
 
 pub use error::Error;

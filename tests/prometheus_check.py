@@ -15,7 +15,6 @@ import argparse
 import io
 import json
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -24,46 +23,18 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
-import uuid
 from pathlib import Path
 
+from loopback import ROOT, frame_jpeg, free_port, request, start_server, stop
+from loopback import localize as localize_in
 from PIL import Image
 
-ROOT = Path(__file__).resolve().parent.parent
-FRAMES = ROOT.parent / "shared/data/7scenes-redkitchen/frames"
 ADMIN_TOKEN = "prometheus-check-admin-token"
 # Grafana's variables, as Grafana would fill them: every scene, and a rate window of several scrapes (1 s apart).
 VARIABLES = {"$__rate_interval": "30s", "$scene": ".*"}
 # The load: held-out demo frames (the README's example frame among them), queried one after another.
 FRAME_NUMBERS = [60 + 2 * i for i in range(10)] + [460 + 2 * i for i in range(10)]
 BURST = 8  # concurrent queries against workers = 1 and queue_depth = 1: some must be answered 503
-
-
-def start_server(binary: Path, scenes: Path) -> tuple[subprocess.Popen, str]:
-    env = {
-        "ASCORE_ADMIN_TOKEN": ADMIN_TOKEN,
-        "ASCORE_WORKERS": "1",
-        "ASCORE_QUEUE_DEPTH": "1",
-        "ASCORE_LOG": "info",
-        "PATH": "/usr/bin:/bin",
-    }
-    server = subprocess.Popen(
-        [str(binary), "serve", "--listen", "127.0.0.1:0", "--scenes", str(scenes)],
-        env=env,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.monotonic() + 120
-    for line in server.stderr:
-        if "address=" in line:
-            rest = line.split("address=")[1]
-            address = "".join(c for c in rest.split()[0] if c.isdigit() or c in ".:")
-            threading.Thread(target=lambda: [None for _ in server.stderr], daemon=True).start()
-            return server, address
-        if time.monotonic() > deadline:
-            break
-    server.kill()
-    raise SystemExit("ascore serve printed no address")
 
 
 def start_prometheus(binary: Path, work: Path, target: str) -> tuple[subprocess.Popen, str]:
@@ -96,41 +67,8 @@ def start_prometheus(binary: Path, work: Path, target: str) -> tuple[subprocess.
     raise SystemExit(f"Prometheus did not get ready:\n{(work / 'prometheus.log').read_text()[-3000:]}")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def multipart(fields: dict[str, str], image: bytes) -> tuple[bytes, str]:
-    boundary = uuid.uuid4().hex
-    parts = [
-        f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode()
-        for name, value in fields.items()
-    ]
-    parts.append(
-        f'--{boundary}\r\nContent-Disposition: form-data; name="image"; filename="photo.jpg"\r\n'
-        "Content-Type: image/jpeg\r\n\r\n".encode()
-        + image
-        + b"\r\n"
-    )
-    return b"".join(parts) + f"--{boundary}--\r\n".encode(), f"multipart/form-data; boundary={boundary}"
-
-
-def request(url: str, method: str = "GET", body: bytes | None = None, headers: dict | None = None) -> int:
-    req = urllib.request.Request(url, data=body, method=method, headers=headers or {})
-    try:
-        with urllib.request.urlopen(req, timeout=120) as response:
-            response.read()
-            return response.status
-    except urllib.error.HTTPError as error:
-        error.read()
-        return error.code
-
-
 def localize(server: str, image: bytes, fx: str = "525") -> int:
-    body, content_type = multipart({"fx": fx, "fy": "525", "cx": "320", "cy": "240"}, image)
-    return request(f"http://{server}/v1/scenes/redkitchen/localize", "POST", body, {"Content-Type": content_type})
+    return localize_in(server, "redkitchen", image, fx)
 
 
 def load(server: str) -> dict[int, int]:
@@ -140,7 +78,7 @@ def load(server: str) -> dict[int, int]:
     def count(status: int) -> None:
         statuses[status] = statuses.get(status, 0) + 1
 
-    frames = [(FRAMES / f"frame-{n:06d}.color.jpg").read_bytes() for n in FRAME_NUMBERS]
+    frames = [frame_jpeg(n) for n in FRAME_NUMBERS]
     for jpeg in frames:
         count(localize(server, jpeg))
     blank = io.BytesIO()
@@ -205,7 +143,8 @@ def main() -> int:
         scenes = work / "scenes"
         scenes.mkdir()
         shutil.copy(ROOT / "models/redkitchen.onnx", scenes / "redkitchen.onnx")
-        server, address = start_server(args.ascore, scenes)
+        env = {"ASCORE_ADMIN_TOKEN": ADMIN_TOKEN, "ASCORE_WORKERS": "1", "ASCORE_QUEUE_DEPTH": "1"}
+        server, address = start_server(args.ascore, scenes, env)
         processes.append(server)
         prometheus, url = start_prometheus(args.prometheus, work, address)
         processes.append(prometheus)
@@ -241,13 +180,7 @@ def main() -> int:
         print("every panel's query returns series")
         return 0
     finally:
-        for process in processes:
-            process.terminate()
-        for process in processes:
-            try:
-                process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        stop(processes)
         shutil.rmtree(work, ignore_errors=True)
 
 

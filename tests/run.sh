@@ -83,12 +83,25 @@ cargo test --locked --features ort --lib --bins --tests
 echo "== cargo build --release (the Dockerfile's build step)"
 cargo build --locked --release --bin ascore
 
-echo "== the Grafana dashboard against a real Prometheus (issue 14)"
-# Debian's prometheus package, installed here when missing (a package registry is the one network CI has).
-if ! command -v prometheus >/dev/null; then
+# Debian's prometheus and chromium for the two checks below, installed here when missing (a package registry is the
+# one network CI has), and Playwright (PyPI) to drive chromium; Playwright's own browser download is never used.
+missing=""
+command -v prometheus >/dev/null || missing="$missing prometheus"
+command -v chromium >/dev/null || missing="$missing chromium"
+if [ -n "$missing" ]; then
   sudo_="$( [ "$(id -u)" = 0 ] || echo sudo )"
   $sudo_ apt-get -qq update
-  DEBIAN_FRONTEND=noninteractive $sudo_ apt-get -qq install -y --no-install-recommends prometheus >/dev/null
+  # shellcheck disable=SC2086 # the package names are meant to split
+  DEBIAN_FRONTEND=noninteractive $sudo_ apt-get -qq install -y --no-install-recommends $missing >/dev/null
 fi
+if ! "$venv/bin/python" -c "import playwright.sync_api" 2>/dev/null; then
+  "$venv/bin/pip" install --quiet "playwright==1.66.0"
+fi
+
+echo "== the Grafana dashboard against a real Prometheus (issue 14)"
 "$venv/bin/python" tests/prometheus_check.py --ascore "$CARGO_TARGET_DIR/release/ascore" \
   --prometheus "$(command -v prometheus)"
+
+echo "== the built-in status page in headless Chromium (issue 14); screenshot in target/ascore-test-artifacts"
+"$venv/bin/python" tests/browser_check.py --ascore "$CARGO_TARGET_DIR/release/ascore" \
+  --chromium "$(command -v chromium)" --out "$CARGO_TARGET_DIR/ascore-test-artifacts"

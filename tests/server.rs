@@ -1017,3 +1017,155 @@ fn put_and_delete_over_the_bundled_demo_on_the_default_folder_leave_the_checkout
     let server = ServerProcess::start_on_default_scenes(&env);
     assert_eq!(scene_ids(&server), ["redkitchen"]);
 }
+
+/// `(c - origin) . axis` of the status report's plan: the projection the page draws.
+fn plan_uv(plan: &Value, centre: &[f64]) -> [f64; 2] {
+    let origin = json_f64s(&plan["origin"], "origin");
+    let along = |axis: &str| {
+        let axis = json_f64s(&plan[axis], axis);
+        (0..3).map(|i| (centre[i] - origin[i]) * axis[i]).sum::<f64>()
+    };
+    [along("u_axis"), along("v_axis")]
+}
+
+#[test]
+fn status_data_counts_answers_and_shows_recent_positions_from_above_over_the_mapping_cameras() {
+    const QUERY: &str = "query-token-0123456789";
+    let server = Server::start(RawConfig { query_token: Some(QUERY.into()), ..RawConfig::default() });
+    let client = http_client();
+    assert_eq!(register(&client, &server, DEMO_SCENE, demo_model()).status().as_u16(), 201);
+    let status = || -> Value {
+        let response = client.get(server.url("/v1/status")).bearer_auth(QUERY).send().expect("GET");
+        assert_eq!(response.status().as_u16(), 200);
+        response.json().expect("JSON")
+    };
+    let (code, body) = problem(client.get(server.url("/v1/status")).send().expect("GET"));
+    assert_eq!(
+        (code, body["code"].as_str()),
+        (401, Some("unauthorized")),
+        "the data follows the query token"
+    );
+    let post = |form: multipart::Form| {
+        client
+            .post(server.url(&format!("/v1/scenes/{DEMO_SCENE}/localize")))
+            .bearer_auth(QUERY)
+            .multipart(form)
+            .send()
+            .expect("POST")
+    };
+    let mut answers = Vec::new();
+    for index in [60, 260, 460, 660] {
+        let response = post(kinect_form(frame(index).0));
+        assert_eq!(response.status().as_u16(), 200);
+        answers.push(response.json::<Value>().expect("JSON"));
+    }
+    assert_eq!(post(form_with(b"not an image".to_vec(), &KINECT)).status().as_u16(), 400);
+
+    let report = status();
+    let scene = &report["scenes"][0];
+    assert_eq!((scene["id"].as_str(), scene["mode"].as_str()), (Some(DEMO_SCENE), Some("dense")));
+    assert_eq!((scene["input_width"].as_u64(), scene["input_height"].as_u64()), (Some(160), Some(120)));
+    assert_eq!(scene["accuracy"]["median_translation_cm"].as_f64().map(|t| (t * 10.0).round()), Some(177.0));
+    let localized = answers.iter().filter(|a| a["localized"] == true).count() as u64;
+    assert!(localized >= 3, "the demo localizes most held-out frames");
+    assert_eq!(scene["localized"].as_u64(), Some(localized));
+    assert_eq!(scene["not_localized"].as_u64(), Some(4 - localized));
+    assert_eq!(scene["errors"].as_u64(), Some(1), "the bad image");
+    // The plan is seen along the mapping cameras' up (-y in 7-Scenes) and holds their 200 positions.
+    let plan = &scene["plan"];
+    assert_eq!(plan["source"], "mapping_cameras");
+    assert!(json_f64s(&plan["up"], "up")[1] < -0.99, "{plan}");
+    let mapping = scene["mapping_cameras_uv"].as_array().expect("positions");
+    assert_eq!(mapping.len(), 200);
+    let recent = scene["recent"].as_array().expect("ring");
+    assert_eq!(recent.len(), 4, "answers, not errors, are kept");
+    for (kept, answer) in recent.iter().zip(&answers) {
+        assert_eq!(kept["localized"], answer["localized"]);
+        assert_eq!(kept["confidence"], answer["confidence"]);
+        if answer["localized"] == true {
+            let centre = json_f64s(&answer["camera_center"], "centre");
+            assert_eq!(json_f64s(&kept["camera_center"], "kept centre"), centre);
+            let uv = json_f64s(&kept["plan_uv"], "plan_uv");
+            let expected = plan_uv(plan, &centre);
+            assert!((uv[0] - expected[0]).abs() < 1e-9 && (uv[1] - expected[1]).abs() < 1e-9);
+            // A held-out frame lies among the mapping cameras (within a metre of one, seen from above).
+            let nearest = mapping
+                .iter()
+                .map(|p| {
+                    let p = json_f64s(p, "uv");
+                    (p[0] - uv[0]).hypot(p[1] - uv[1])
+                })
+                .fold(f64::INFINITY, f64::min);
+            assert!(nearest < 1.0, "{nearest} m from the nearest mapping camera");
+        } else {
+            assert!(kept["plan_uv"].is_null());
+        }
+    }
+    let summary = &scene["recent_summary"];
+    assert_eq!(summary["answers"].as_u64(), Some(4));
+    assert_eq!(summary["localized_ratio"].as_f64(), Some(localized as f64 / 4.0));
+    let latency = &summary["latency_ms"];
+    let (p50, p95, p99) = (latency["p50"].as_f64(), latency["p95"].as_f64(), latency["p99"].as_f64());
+    assert!(p50 > Some(0.0) && p50 <= p95 && p95 <= p99, "{latency}");
+    assert_eq!(report["recent_capacity"].as_u64(), Some(100));
+
+    // A replaced scene starts afresh (its positions were in the old map); a deleted one is gone.
+    assert_eq!(register(&client, &server, DEMO_SCENE, demo_model()).status().as_u16(), 200);
+    let scene = &status()["scenes"][0];
+    assert_eq!((scene["localized"].as_u64(), scene["recent"].as_array().map(Vec::len)), (Some(0), Some(0)));
+    let response =
+        client.delete(server.url(&format!("/v1/scenes/{DEMO_SCENE}"))).bearer_auth(ADMIN_TOKEN).send();
+    assert_eq!(response.expect("DELETE").status().as_u16(), 204);
+    assert_eq!(status()["scenes"].as_array().map(Vec::len), Some(0));
+}
+
+#[test]
+fn with_recent_answers_off_no_position_is_kept() {
+    let server = Server::start(RawConfig { recent_answers: Some(0), ..RawConfig::default() });
+    let client = http_client();
+    assert_eq!(register(&client, &server, DEMO_SCENE, demo_model()).status().as_u16(), 201);
+    let answer: Value = localize(&client, &server, DEMO_SCENE, frame(460).0).json().expect("JSON");
+    assert_eq!(answer["localized"], true);
+    let report: Value = client.get(server.url("/v1/status")).send().expect("GET").json().expect("JSON");
+    let scene = &report["scenes"][0];
+    assert_eq!(report["recent_capacity"].as_u64(), Some(0));
+    assert_eq!((scene["localized"].as_u64(), scene["recent"].as_array().map(Vec::len)), (Some(1), Some(0)));
+    assert!(scene["recent_summary"]["latency_ms"].is_null());
+}
+
+#[test]
+fn the_status_page_comes_from_the_binary_and_refers_to_nothing_outside_the_server() {
+    let server = Server::start(RawConfig {
+        query_token: Some("query-token-0123456789".into()),
+        ..RawConfig::default()
+    });
+    let client = http_client();
+    let fetch = |path: &str| {
+        let response = client.get(server.url(path)).send().expect("GET");
+        let status = response.status().as_u16();
+        let header = |name: &str| {
+            response.headers().get(name).and_then(|v| v.to_str().ok()).unwrap_or_default().to_owned()
+        };
+        let (content_type, policy) = (header("content-type"), header("content-security-policy"));
+        (status, content_type, policy, response.text().expect("text"))
+    };
+    // The page holds no data, so it is served without the query token; its data is not (test above).
+    let (status, content_type, policy, html) = fetch("/");
+    assert_eq!((status, content_type.as_str()), (200, "text/html; charset=utf-8"));
+    assert!(policy.contains("default-src 'none'") && policy.contains("connect-src 'self'"), "{policy}");
+    assert!(html.contains("src=\"/ui/app.js\"") && html.contains("href=\"/ui/app.css\""));
+    let (js_status, js_type, _, js) = fetch("/ui/app.js");
+    let (css_status, css_type, _, css) = fetch("/ui/app.css");
+    assert_eq!((js_status, js_type.as_str()), (200, "text/javascript; charset=utf-8"));
+    assert_eq!((css_status, css_type.as_str()), (200, "text/css; charset=utf-8"));
+    // Offline: no address outside this server in any asset (the SVG namespace is a name, not a fetch).
+    for (name, text) in [("index.html", &html), ("app.js", &js), ("app.css", &css)] {
+        let outside = text.replace("http://www.w3.org/2000/svg", "");
+        assert!(
+            !outside.contains("http://") && !outside.contains("https://") && !outside.contains("//cdn"),
+            "{name}"
+        );
+    }
+    let (status, _, _, body) = fetch("/ui/other.js");
+    assert_eq!(status, 404, "{body}");
+}

@@ -248,6 +248,7 @@ pub async fn localize(
     };
     let count_error = |error: Error| {
         state.metrics.localize_total.with_label_values(&[id.as_str(), "error"]).inc();
+        state.recent.record_error(id.as_str());
         Problem(error)
     };
     check_declared_length(&headers, state.config.max_image_bytes).map_err(count_error)?;
@@ -292,5 +293,6 @@ pub async fn localize(
         .and_then(|result| result)
         .map_err(count_error)?;
     state.metrics.observe_localization(&answer);
+    state.recent.record(&answer, std::time::SystemTime::now());
     Ok(Json(answer))
 }

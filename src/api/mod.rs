@@ -8,6 +8,7 @@
 mod health;
 mod localize;
 pub mod openapi;
+mod page;
 pub mod problem;
 mod scenes;
 mod transport;
@@ -28,6 +29,7 @@ use crate::compute::{ComputePool, GaugeGuard};
 use crate::config::{ScenesFolder, ServeConfig};
 use crate::metrics::Metrics;
 use crate::scene::{SceneRegistry, SceneStore, bundled};
+use crate::status::RecentAnswers;
 use problem::{ErrorCode, Problem};
 use tokio::sync::Semaphore;
 
@@ -44,6 +46,10 @@ pub struct AppState {
     pub config: Arc<ServeConfig>,
     /// Set when shutdown begins: `/readyz` answers 503 while in-flight requests drain.
     pub draining: Arc<AtomicBool>,
+    /// The status page's counts and recent answers per scene.
+    pub recent: Arc<RecentAnswers>,
+    /// When the state was opened (the status page's uptime).
+    pub started: Instant,
     /// Places for localize bodies being received (`max_body_reads`): bodies arrive before a compute place is
     /// taken, so that a slow client holds one of these and never a worker or a queue slot (issue 18).
     body_reads: Arc<Semaphore>,
@@ -91,6 +97,8 @@ impl AppState {
             body_reads: Arc::new(Semaphore::new(config.transport.max_body_reads)),
             uploads: Arc::new(Semaphore::new(config.transport.max_concurrent_uploads)),
             client_requests: transport::PerClient::default(),
+            recent: Arc::new(RecentAnswers::new(config.recent_answers)),
+            started: Instant::now(),
             config: Arc::new(config),
             draining: Arc::new(AtomicBool::new(false)),
         })
@@ -224,6 +232,9 @@ pub fn app(state: AppState) -> Router {
                 .delete(scenes::remove)
                 .layer(DefaultBodyLimit::max(model_limit)),
         )
+        .route("/v1/status", get(page::status))
+        .route("/", get(page::index))
+        .route("/ui/{asset}", get(page::asset))
         .route("/metrics", get(health::metrics))
         .route("/healthz", get(health::healthz))
         .route("/readyz", get(health::readyz))

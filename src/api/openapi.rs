@@ -31,12 +31,13 @@ impl Modify for BearerAuth {
         super::health::healthz,
         super::health::readyz,
         super::health::metrics,
+        super::page::status,
     ),
     modifiers(&BearerAuth),
     tags(
         (name = "localize", description = "Pose queries"),
         (name = "scenes", description = "Scene management (PUT and DELETE need the admin token)"),
-        (name = "health", description = "Liveness, readiness and metrics"),
+        (name = "health", description = "Liveness, readiness, metrics and the status page's data"),
     )
 )]
 pub struct ApiDoc;

@@ -188,6 +188,8 @@ pub async fn register(
     match result {
         Ok((scene, replaced)) => {
             counter(if replaced { "replace" } else { "register" }, "ok");
+            // Positions in the old map mean nothing in the new one.
+            state.recent.forget(scene.id.as_str());
             state.metrics.scenes_loaded.set(state.registry.len() as i64);
             tracing::info!(scene = %scene.id, replaced, sha256 = scene.info.sha256, "scene registered");
             let status = if replaced { StatusCode::OK } else { StatusCode::CREATED };
@@ -216,6 +218,7 @@ pub async fn remove(
     let id = SceneId::parse(&scene)?;
     state.registry.remove(&id)?;
     state.metrics.forget_scene(id.as_str());
+    state.recent.forget(id.as_str());
     state.metrics.scenes_loaded.set(state.registry.len() as i64);
     state.metrics.scene_operations_total.with_label_values(&["delete", "ok"]).inc();
     tracing::info!(scene = %id, "scene deleted");

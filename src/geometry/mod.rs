@@ -8,6 +8,7 @@ pub mod camera;
 pub mod correspondences;
 mod error;
 pub mod p3p;
+pub mod plan;
 pub mod ransac;
 pub mod refine;
 pub mod rng;
@@ -20,6 +21,7 @@ pub use absolute_pose::{
 pub use camera::{BrownConrady, Camera};
 pub use correspondences::Correspondences;
 pub use error::GeometryError;
+pub use plan::PlanView;
 pub use ransac::{RansacOptions, RansacStats, SprtOptions, StopReason};
 pub use refine::{RefineOptions, RobustLoss};
 pub use transform::{CameraFromWorld, Transform, WorldFromCamera, frame};

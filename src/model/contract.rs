@@ -20,6 +20,8 @@ const CELL_CENTRE: &str = "8j+4,8i+4";
 const NORMALISATION: &str = "x/255*2-1";
 /// Most keypoints a sparse contract may ask for (the paper's SuperPoint setting is 4096).
 const MAX_KEYPOINTS: usize = 16_384;
+/// Most mapping camera positions a contract may list (the trainer writes at most 2000).
+const MAX_MAPPING_CAMERAS: usize = 20_000;
 /// Longest descriptor a sparse contract may declare (the paper's models use 256 and 512); with
 /// [`MAX_KEYPOINTS`] it bounds the head's input at 64 MiB.
 const MAX_DESCRIPTOR_DIM: usize = 1024;
@@ -119,6 +121,21 @@ pub struct EncoderNotice {
     pub licence: String,
 }
 
+/// Where the scene's mapping frames were taken (`mapping_cameras`, written by the trainer's `map` and
+/// `annotate`): camera centres in the world frame, metres, and the cameras' mean up direction, for the status
+/// page's view from above. Optional: files exported before it have none.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct MappingCameras {
+    /// `world`.
+    pub frame: String,
+    /// `m`.
+    pub units: String,
+    /// The mean of the mapping cameras' up vectors (minus their OpenCV y axes), world frame.
+    pub up: Option<[f64; 3]>,
+    /// Camera centres, world frame, metres.
+    pub positions: Vec<[f64; 3]>,
+}
+
 /// The fields of the contract the server uses, validated; `raw` keeps the whole JSON.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Contract {
@@ -136,6 +153,8 @@ pub struct Contract {
     pub parameters: Option<u64>,
     /// The embedded pretrained encoder, when the scene has one (`architecture.encoder`).
     pub encoder: Option<EncoderNotice>,
+    /// Where the mapping frames were taken, when the file records it.
+    pub mapping_cameras: Option<MappingCameras>,
     /// The contract as embedded in the file.
     pub raw: serde_json::Value,
 }
@@ -152,6 +171,7 @@ struct RawContract {
     detector: Option<DetectorSpec>,
     features: Option<FeaturesSpec>,
     head: Option<HeadSpec>,
+    mapping_cameras: Option<MappingCameras>,
 }
 
 /// Checks the sparse sections against the input size and each other.
@@ -197,6 +217,28 @@ fn sparse_spec(c: &RawContract) -> Result<SparseSpec, Error> {
         ));
     }
     Ok(SparseSpec { detector, features, head })
+}
+
+/// The positions are finite world coordinates in metres, and not too many.
+fn check_mapping_cameras(cameras: &MappingCameras) -> Result<(), Error> {
+    let invalid = |message: String| Err(Error::InvalidContract(message));
+    if cameras.frame != "world" || cameras.units != "m" {
+        return invalid(format!(
+            "mapping_cameras in {:?} and frame {:?}; expected \"m\" and \"world\"",
+            cameras.units, cameras.frame
+        ));
+    }
+    if cameras.positions.len() > MAX_MAPPING_CAMERAS {
+        return invalid(format!(
+            "mapping_cameras lists {} positions, at most {MAX_MAPPING_CAMERAS}",
+            cameras.positions.len()
+        ));
+    }
+    let finite = |p: &[f64; 3]| p.iter().all(|c| c.is_finite());
+    if !cameras.positions.iter().all(finite) || !cameras.up.as_ref().is_none_or(finite) {
+        return invalid("mapping_cameras holds a non-finite coordinate".into());
+    }
+    Ok(())
 }
 
 impl Contract {
@@ -261,6 +303,9 @@ impl Contract {
                 Error::InvalidContract(format!("architecture.encoder needs a name and a licence: {e}"))
             })?),
         };
+        if let Some(cameras) = &c.mapping_cameras {
+            check_mapping_cameras(cameras)?;
+        }
         Ok(Self {
             mode: c.mode,
             input: c.input,
@@ -269,6 +314,7 @@ impl Contract {
             sparse,
             parameters,
             encoder,
+            mapping_cameras: c.mapping_cameras,
             raw,
         })
     }
@@ -300,6 +346,26 @@ mod tests {
         assert_eq!(contract.parameters, Some(841_507));
         assert_eq!(contract.raw["scene_offset"][2], 0.3);
         assert_eq!(contract.encoder, None);
+        assert_eq!(contract.mapping_cameras, None);
+    }
+
+    #[test]
+    fn reads_the_mapping_cameras_and_refuses_non_finite_ones() {
+        let mut json = contract_json();
+        json["mapping_cameras"] = serde_json::json!({"frame": "world", "units": "m", "up": [0.0, -1.0, 0.0],
+            "positions": [[0.1, 0.2, 0.3], [1.0, 2.0, 3.0]]});
+        let contract = Contract::from_json(&json.to_string()).expect("valid");
+        let cameras = contract.mapping_cameras.expect("listed");
+        assert_eq!((cameras.positions[1], cameras.up), ([1.0, 2.0, 3.0], Some([0.0, -1.0, 0.0])));
+        let mut in_mm = json.clone();
+        in_mm["mapping_cameras"]["units"] = "mm".into();
+        // JSON has no infinity; a number past f64's range is the way a file can ask for one.
+        let overflowing = json.to_string().replace("[0.1,0.2,0.3]", "[0.1,1e400,0.3]");
+        assert!(overflowing.contains("1e400"));
+        for text in [in_mm.to_string(), overflowing] {
+            let error = Contract::from_json(&text).expect_err("refused");
+            assert_eq!(error.code(), "invalid_contract", "{text}");
+        }
     }
 
     #[test]

@@ -21,7 +21,7 @@ pub use backend::{
 };
 pub use contract::{
     CONTRACT_FORMAT, CONTRACT_KEY, Contract, DetectorSpec, EncoderNotice, FeaturesSpec, HeadSpec, InputSpec,
-    OutputSpec, SparseSpec,
+    MappingCameras, OutputSpec, SparseSpec,
 };
 pub use graph::cut;
 pub use keypoints::{sample_bilinear, select_keypoints};

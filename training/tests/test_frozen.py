@@ -150,6 +150,13 @@ def test_map_writes_a_checked_scene_with_its_held_out_accuracy(redkitchen, tmp_p
     # Draws fall below --draws when the bank would take more than a third of the budget (a loaded machine).
     assert contract["training"]["frames"] == 40 and contract["training"]["draws"] in (1, 2)
     assert contract["training"]["holdout"] == {"spec": "30-39", "gap": 5, "frames": 10}
+    # The mapping frames' cameras, not the held-out ones: 40 positions, none of frames 30-39.
+    held_out = {
+        tuple(round(float(c), 3) for c in f.world_from_camera[:3, 3])
+        for f in select_frames(open_dataset(redkitchen), "30-39").frames
+    }
+    positions = contract["mapping_cameras"]["positions"]
+    assert len(positions) == 40 and not held_out & {tuple(p) for p in positions}
     report = json.loads((tmp_path / "eval.json").read_text())
     assert contract["accuracy"]["pct_10cm_5deg"] == report["summary"]["pct_10cm_5deg"]
     assert "/" not in json.dumps(contract["training"]["dataset"])

@@ -145,7 +145,43 @@ def test_map_cli_writes_the_file_and_reports(redkitchen, tmp_path, capsys):
     assert "4 frames (0 skipped without depth)" in printed.out and out.is_file()
     # Not a terminal: progress as lines, one per tenth (here every frame).
     assert "map: 4/4 frames\n" in printed.err
-    assert read_contract(out)["architecture"]["encoder"]["name"] == "ALIKE-t"
+    contract = read_contract(out)
+    assert contract["architecture"]["encoder"]["name"] == "ALIKE-t"
+    # Where the mapped frames were taken, for the server's view from above: their pose files' camera centres.
+    frames = select_frames(open_dataset(redkitchen), "0-3").frames
+    centres = [[round(float(c), 3) for c in f.world_from_camera[:3, 3]] for f in frames]
+    assert contract["mapping_cameras"]["positions"] == centres
+
+
+def test_mapping_cameras_are_the_centres_evenly_thinned_with_the_mean_up(redkitchen, tmp_path, capsys):
+    from ascore_train.contract import MAX_MAPPING_CAMERAS, mapping_cameras
+
+    # Cameras on a line along x, each looking along +z with OpenCV's y axis pointing down the world's -y: up +y.
+    poses = []
+    for i in range(5000):
+        pose = np.diag([1.0, -1.0, -1.0, 1.0])
+        pose[:3, 3] = [i * 1e-3, 1.5, 0.0]
+        poses.append(pose)
+    cameras = mapping_cameras(poses)
+    assert (cameras["frame"], cameras["units"], cameras["up"]) == ("world", "m", [0.0, 1.0, 0.0])
+    assert len(cameras["positions"]) == MAX_MAPPING_CAMERAS
+    assert cameras["positions"][0] == [0.0, 1.5, 0.0] and cameras["positions"][-1] == [4.999, 1.5, 0.0]
+    # annotate writes the same into an existing file, in place; the graph is untouched.
+    scene = tmp_path / "scene.onnx"
+    argv = ["map", "--method", "lookup", "--dataset", str(redkitchen), "--frames", "0-1", "--split", "all"]
+    argv += ["--encoder", str(ALIKE / "alike-t.pth"), "--out", str(scene), "--height", "64", "--width", "96"]
+    assert main(argv) == 0
+    contract = read_contract(scene)
+    del contract["mapping_cameras"]
+    from ascore_train.contract import write_contract
+
+    write_contract(scene, contract)
+    argv = ["annotate", "--model", str(scene), "--dataset", str(redkitchen), "--split", "all", "--frames", "5-7"]
+    assert main(argv) == 0
+    assert f"{scene}: 3 mapping camera positions" in capsys.readouterr().out
+    frames = select_frames(open_dataset(redkitchen), "5-7").frames
+    assert read_contract(scene)["mapping_cameras"] == mapping_cameras([f.world_from_camera for f in frames])
+    assert {k: v for k, v in read_contract(scene).items() if k != "mapping_cameras"} == contract
 
 
 def _assert_nothing_written(folder):

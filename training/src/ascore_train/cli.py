@@ -1,4 +1,4 @@
-"""The `ascore-train` command: prepare | train | export | evaluate | recover | golden | triangulate | map.
+"""The `ascore-train` command: prepare | train | export | evaluate | recover | golden | triangulate | map | annotate.
 
 This module owns argument parsing and the error boundary: an `AscoreError` (bad input) is printed as one line
 "ascore-train: error: ..." on stderr with exit status 2, never as a traceback.
@@ -128,6 +128,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     recover.add_argument("--model", required=True, help="a dense .onnx scene file written by ascore-train export")
     recover.add_argument("--out", required=True, help="the checkpoint to write (e.g. run/checkpoint.pt)")
+
+    annotate = commands.add_parser(
+        "annotate",
+        help="write where the mapping frames were taken (mapping_cameras) into a scene file's contract, for the "
+        "server's status page (map writes it itself)",
+    )
+    annotate.add_argument("--model", required=True, help="the .onnx scene file to annotate in place")
+    _add_dataset_args(annotate, "train")
 
     golden = commands.add_parser("golden", help="write the golden input and output tensors for the server's tests")
     golden.add_argument("--model", required=True, help="an exported .onnx scene model")
@@ -262,6 +270,15 @@ def _run(args) -> int:
             f"{result['checkpoint']}: {result['preset']} at iteration {result['iteration']}, ONNX Runtime parity "
             f"{result['max_difference_m']:.2e} m"
         )
+        return 0
+    if args.command == "annotate":
+        from .contract import mapping_cameras, read_contract, write_contract
+
+        dataset = _open(args)
+        contract = read_contract(args.model)
+        contract["mapping_cameras"] = mapping_cameras([f.world_from_camera for f in dataset.frames])
+        write_contract(args.model, contract)
+        print(f"{args.model}: {len(contract['mapping_cameras']['positions'])} mapping camera positions")
         return 0
     if args.command == "golden":
         from .golden import write_golden

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import onnx
 
 from .errors import ExportError
@@ -49,6 +50,29 @@ def write_contract(path: str | Path, contract: dict) -> None:
     model = onnx.load(str(path))
     set_contract(model, contract)
     onnx.save(model, str(path))
+
+
+MAX_MAPPING_CAMERAS = 2000
+
+
+def mapping_cameras(world_from_camera: list[np.ndarray]) -> dict:
+    """The contract's `mapping_cameras`: where the mapping frames were taken, for the server's view from above.
+
+    `positions` are the camera centres (world frame, metres, millimetre precision), at most MAX_MAPPING_CAMERAS of
+    them evenly spaced over the frames' order; `up` is the mean of the cameras' up vectors (minus their OpenCV y
+    axes), a guess of gravity for a handheld capture, which the server uses as the plan's normal."""
+    if not world_from_camera:
+        raise ExportError("mapping_cameras needs at least one frame pose")
+    poses = np.stack([np.asarray(p, dtype=np.float64) for p in world_from_camera])
+    keep = np.unique(np.linspace(0, len(poses) - 1, min(len(poses), MAX_MAPPING_CAMERAS)).round().astype(int))
+    up = -poses[:, :3, 1].mean(axis=0)
+    norm = float(np.linalg.norm(up))
+    return {
+        "frame": "world",
+        "units": "m",
+        "up": [round(float(c), 4) for c in up / norm] if norm > 1e-6 else None,
+        "positions": [[round(float(c), 3) for c in poses[i, :3, 3]] for i in keep],
+    }
 
 
 def onnx_session(path: str | Path, threads: int | None = None):

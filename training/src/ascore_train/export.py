@@ -12,7 +12,9 @@ contract is JSON under metadata_props key "ascore.contract" (format "ascore-scen
   must NOT add it again (it is recorded for information and for models that might carry it outside);
 - architecture (preset, sizes, parameter count), training (data summary, iterations, hardware, settings, and for a
   fine-tune `init_from`, the run it started from, and `total_iterations`: `train.training_summary`), accuracy (the
-  `evaluate` summary when known, else null).
+  `evaluate` summary when known, else null);
+- mapping_cameras (optional): frame "world", units "m", `up` and `positions` of the mapping cameras
+  (`contract.mapping_cameras`; written by `map` and `annotate`), for the server's view from above.
 
 The contract is read and written through `contract` (no torch needed there). The exported graph uses the
 "matmul" attention path (MatMul/Softmax only) at opset 17 with the legacy exporter (dynamo=False), which

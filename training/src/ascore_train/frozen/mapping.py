@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from ..augment import AugmentConfig
-from ..contract import CONTRACT_FORMAT, INPUT_NAME, OUTPUT_NAME, write_contract
+from ..contract import CONTRACT_FORMAT, INPUT_NAME, OUTPUT_NAME, mapping_cameras, write_contract
 from ..data import Dataset, select_frames
 from ..errors import AscoreError, DatasetError, ExportError
 from ..evaluate import evaluate
@@ -242,6 +242,7 @@ def map_regression_scene(
         },
     }
     contract = build_contract(net, settings, record, training, accuracy if held is None else None)
+    contract["mapping_cameras"] = mapping_cameras([s.world_from_camera for s in samples])
     image_b1hw = image_tensor(samples[0].image_hw)
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(f".{out.name}.partial-{os.getpid()}")

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from ..contract import CONTRACT_FORMAT, INPUT_NAME, OUTPUT_NAME
+from ..contract import CONTRACT_FORMAT, INPUT_NAME, OUTPUT_NAME, mapping_cameras
 from ..data import Dataset
 from ..errors import ExportError
 from ..export import check_parity, dense_io_contract, export_graph, image_tensor
@@ -152,6 +152,8 @@ def map_lookup_scene(
         "hardware": {"device": "cpu", "platform": platform.platform(), "torch": torch.__version__},
     }
     contract = build_lookup_contract(graph, settings, record, lookup_map, training)
+    mapped = set(lookup_map.frame_names)
+    contract["mapping_cameras"] = mapping_cameras([f.world_from_camera for f in dataset.frames if f.name in mapped])
     sample = prepare_frame(next(f for f in dataset.frames if f.name == lookup_map.frame_names[0]), *graph.grid_px)
     image_b1hw = image_tensor(sample.image_hw)
     out.parent.mkdir(parents=True, exist_ok=True)
