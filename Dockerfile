@@ -1,26 +1,45 @@
-# The ascore server with the bundled demo scene. Build: docker build -t ascore .
-# Run: docker run -p 8080:8080 -v ascore-scenes:/scenes -e ASCORE_ADMIN_TOKEN=... ascore
+# The ascore server with the bundled demo scenes.
 #
-# The build step is the one tests/run.sh (CI) runs: cargo build --release --locked --bin ascore.
+#   docker build -t ascore .
+#   docker run -p 8080:8080 -v ascore-scenes:/scenes -e ASCORE_ADMIN_TOKEN=... ascore
+#
+# The last stage (`runtime`) builds the binary in the `build` stage, with the build step tests/run.sh (CI) runs.
+# To package a binary built outside Docker instead (cargo build --release --locked --bin ascore, on a glibc no
+# newer than bookworm's 2.36), build the `prebuilt` stage: it copies target/release/ascore from the context (strip
+# it first, `objcopy --strip-debug target/release/ascore`: the line tables make it 228 MB instead of 47 MB).
+#
+#   docker build --target prebuilt -t ascore .
+#
+# Both stages share `runtime-base`, so the two images differ in the binary's origin only. tests/container_check.py
+# builds `prebuilt` with buildah and runs it, and fails when the build stage's COPY lines miss a file the release
+# build reads (cargo's dep-info), so keep every input of `cargo build` in them.
 
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
-COPY Cargo.toml Cargo.lock rustfmt.toml ./
+COPY Cargo.toml Cargo.lock ./
 COPY src src
+COPY models models
 COPY benches benches
-COPY tests tests
-RUN cargo build --release --locked --bin ascore
+RUN cargo build --release --locked --bin ascore && objcopy --strip-debug target/release/ascore
 
-FROM debian:bookworm-slim
+FROM debian:bookworm-slim AS runtime-base
 RUN useradd --system --uid 10001 --home-dir /nonexistent --shell /usr/sbin/nologin ascore \
     && mkdir /scenes && chown ascore /scenes
-COPY --from=build /src/target/release/ascore /usr/local/bin/ascore
-# The demo scene is copied into the volume's initial content; registered scenes persist in the volume.
+# The demo scenes are the volume's initial content; registered scenes persist in the volume.
 COPY --chown=ascore models/ /scenes/
 USER ascore
 VOLUME /scenes
-ENV ASCORE_LISTEN=0.0.0.0:8080 ASCORE_SCENES=/scenes
+# docker stop sends SIGTERM, then SIGKILL after 10 s: the server stops accepting, gives requests in flight 8 s
+# (drain_timeout_ms) and exits 0 inside that grace period.
+ENV ASCORE_LISTEN=0.0.0.0:8080 ASCORE_SCENES=/scenes ASCORE_DRAIN_TIMEOUT_MS=8000
 EXPOSE 8080
 HEALTHCHECK --interval=30s --timeout=6s --start-period=20s CMD ["/usr/local/bin/ascore", "health", "--address", "127.0.0.1:8080"]
+STOPSIGNAL SIGTERM
 ENTRYPOINT ["/usr/local/bin/ascore"]
 CMD ["serve"]
+
+FROM runtime-base AS prebuilt
+COPY target/release/ascore /usr/local/bin/ascore
+
+FROM runtime-base AS runtime
+COPY --from=build /src/target/release/ascore /usr/local/bin/ascore

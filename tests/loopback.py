@@ -71,16 +71,19 @@ def multipart(fields: dict[str, str], image: bytes) -> tuple[bytes, str]:
     return b"".join(parts) + f"--{boundary}--\r\n".encode(), f"multipart/form-data; boundary={boundary}"
 
 
-def request(url: str, method: str = "GET", body: bytes | None = None, headers: dict | None = None) -> int:
-    """The response's status code (the body is read and dropped)."""
+def fetch(url: str, method: str = "GET", body: bytes | None = None, headers: dict | None = None) -> tuple[int, str]:
+    """The response's status code and body; an HTTP error status is an answer, a connection error raises."""
     req = urllib.request.Request(url, data=body, method=method, headers=headers or {})
     try:
         with urllib.request.urlopen(req, timeout=120) as response:
-            response.read()
-            return response.status
+            return response.status, response.read().decode(errors="replace")
     except urllib.error.HTTPError as error:
-        error.read()
-        return error.code
+        return error.code, error.read().decode(errors="replace")
+
+
+def request(url: str, method: str = "GET", body: bytes | None = None, headers: dict | None = None) -> int:
+    """The response's status code."""
+    return fetch(url, method, body, headers)[0]
 
 
 def localize(server: str, scene: str, image: bytes, fx: str = "525", headers: dict[str, str] | None = None) -> int:

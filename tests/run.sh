@@ -83,11 +83,14 @@ cargo test --locked --features ort --lib --bins --tests
 echo "== cargo build --release (the Dockerfile's build step)"
 cargo build --locked --release --bin ascore
 
-# Debian's prometheus and chromium for the two checks below, installed here when missing (a package registry is the
-# one network CI has), and Playwright (PyPI) to drive chromium; Playwright's own browser download is never used.
+# Debian's prometheus, chromium, buildah and debootstrap for the checks below, installed here when missing (a package
+# registry is the one network CI has), and Playwright (PyPI) to drive chromium; Playwright's own browser download is
+# never used.
 missing=""
 command -v prometheus >/dev/null || missing="$missing prometheus"
 command -v chromium >/dev/null || missing="$missing chromium"
+command -v buildah >/dev/null || missing="$missing buildah"
+command -v debootstrap >/dev/null || missing="$missing debootstrap"
 if [ -n "$missing" ]; then
   sudo_="$( [ "$(id -u)" = 0 ] || echo sudo )"
   $sudo_ apt-get -qq update
@@ -105,3 +108,16 @@ echo "== the Grafana dashboard against a real Prometheus (issue 14)"
 echo "== the built-in status page in headless Chromium (issue 14); screenshot in target/ascore-test-artifacts"
 "$venv/bin/python" tests/browser_check.py --ascore "$CARGO_TARGET_DIR/release/ascore" \
   --chromium "$(command -v chromium)" --out "$CARGO_TARGET_DIR/ascore-test-artifacts"
+
+echo "== the container image: Dockerfile drift, then built with buildah and run (issue 19)"
+# Root for buildah's chroot isolation and the network namespace the image runs in; the base image and the image
+# store are cached outside the clone. Exit 3: buildah cannot run on this machine (printed), the drift check passed.
+as_root="$( [ "$(id -u)" = 0 ] || echo sudo )"
+status=0
+$as_root "$venv/bin/python" tests/container_check.py --ascore "$CARGO_TARGET_DIR/release/ascore" \
+  --cache "$HOME/.cache/ascore/container" || status=$?
+if [ "$status" = 3 ]; then
+  echo "container image check skipped (reason above)"
+elif [ "$status" != 0 ]; then
+  exit "$status"
+fi
