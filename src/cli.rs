@@ -266,11 +266,12 @@ fn offline_config() -> Result<ServeConfig, crate::Error> {
     Ok(config)
 }
 
+/// `--intrinsics fx,fy,cx,cy`, with the checks a served query gets (`service::input::camera`).
 fn camera_from(intrinsics: &[f64]) -> Result<Camera, crate::Error> {
     let &[fx, fy, cx, cy] = intrinsics else {
         return Err(crate::Error::InvalidRequest("--intrinsics takes fx,fy,cx,cy".into()));
     };
-    Ok(Camera::pinhole(fx, fy, cx, cy)?)
+    crate::service::input::camera(fx, fy, cx, cy, crate::geometry::BrownConrady::default())
 }
 
 fn write_file(path: &Path, text: &str) -> Result<(), crate::Error> {

@@ -2,8 +2,10 @@
 //!
 //! Dependencies point one way: [`geometry`] (cameras, poses, PnP-RANSAC) knows only nalgebra; [`model`] knows
 //! tract and the ONNX contract; [`scene`] stores and registers models; [`localize`] is the one pipeline every
-//! entry point calls; [`api`] is the only code that knows axum. [`compute`] bounds CPU work, [`metrics`] and
-//! [`config`] hold names and settings, [`status`] the status page's recent answers, [`Error`] the stable error codes. [`cli`] and [`bench`] are entry points.
+//! entry point calls; [`service`] is the transport-free layer (state, authorization, validated inputs, localize
+//! with admission and metrics, scene operations) that [`api`], the only code that knows axum, and [`cli`] call.
+//! [`compute`] bounds CPU work, [`metrics`] and [`config`] hold names and settings, [`status`] the status page's
+//! recent answers, [`Error`] the stable error codes. [`cli`] and [`bench`] are entry points.
 
 pub mod api;
 pub mod bench;
@@ -18,6 +20,7 @@ pub mod localize;
 pub mod metrics;
 pub mod model;
 pub mod scene;
+pub mod service;
 pub mod status;
 
 pub use error::Error;

@@ -121,6 +121,28 @@ fn eval_writes_csv_and_json_and_counts_an_unreadable_frame() {
     assert_eq!(lines[1].split(',').count(), lines[0].split(',').count());
 }
 
+/// Regression (issue 13): `ascore localize` took a principal point of 0 or below, which HTTP refuses; both
+/// now validate through `service::input::camera`.
+#[test]
+fn localize_refuses_the_intrinsics_http_refuses() {
+    let model = manifest_dir().join("models/redkitchen.onnx");
+    let image = frames_dir().join("frame-000460.color.jpg");
+    for intrinsics in ["525,525,-1,240", "525,525,320,0", "525,525,nan,240"] {
+        let output = ascore(&[
+            "localize",
+            "--scene",
+            path(&model),
+            "--image",
+            path(&image),
+            "--intrinsics",
+            intrinsics,
+        ]);
+        assert!(!output.status.success(), "{intrinsics}");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(stderr.contains("error[invalid_intrinsics]"), "{intrinsics}: {stderr}");
+    }
+}
+
 #[test]
 fn eval_refuses_bad_datasets_with_a_message_and_a_failing_exit_code() {
     let dir = tempfile::tempdir().expect("tempdir");

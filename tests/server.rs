@@ -640,7 +640,7 @@ fn overload_is_answered_with_503_and_retry_after() {
     let client = http_client();
     assert_eq!(register(&client, &server, DEMO_SCENE, demo_model()).status().as_u16(), 201);
     let url = server.url(&format!("/v1/scenes/{DEMO_SCENE}/localize"));
-    let held = server.state.compute.admit().expect("the only place");
+    let held = server.state.service.compute.admit().expect("the only place");
     let (jpeg, _) = frame(60);
     let response = client.post(&url).multipart(kinect_form(jpeg.clone())).send().expect("POST");
     assert_eq!(response.headers().get("retry-after").and_then(|v| v.to_str().ok()), Some("3"));

@@ -1,7 +1,5 @@
 //! Liveness, readiness, metrics exposition and the OpenAPI document.
 
-use std::sync::atomic::Ordering;
-
 use axum::Json;
 use axum::extract::State;
 use axum::http::{StatusCode, header};
@@ -10,6 +8,7 @@ use axum::response::IntoResponse;
 use super::AppState;
 use super::problem::Problem;
 use crate::Error;
+use crate::service::Scope;
 
 /// Readiness answer.
 #[derive(Debug, serde::Serialize, utoipa::ToSchema)]
@@ -32,10 +31,10 @@ pub async fn healthz() -> &'static str {
     (status = 503, description = "Draining before shutdown", body = Readiness),
 ))]
 pub async fn readyz(State(state): State<AppState>) -> impl IntoResponse {
-    let draining = state.draining.load(Ordering::SeqCst);
+    let draining = state.service.is_draining();
     let body = Readiness {
         status: if draining { "draining" } else { "ready" }.into(),
-        scenes: state.registry.len(),
+        scenes: state.service.registry.len(),
     };
     (if draining { StatusCode::SERVICE_UNAVAILABLE } else { StatusCode::OK }, Json(body))
 }
@@ -49,8 +48,8 @@ pub async fn metrics(
     State(state): State<AppState>,
     headers: axum::http::HeaderMap,
 ) -> Result<impl IntoResponse, Problem> {
-    super::require_metrics(&state, &headers)?;
-    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.metrics.render()))
+    state.service.authorize(Scope::Metrics, super::bearer(&headers))?;
+    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.service.metrics.render()))
 }
 
 /// This API's OpenAPI 3.1 document.

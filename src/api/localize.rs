@@ -8,13 +8,11 @@ use base64::Engine;
 use serde::Deserialize;
 
 use super::problem::Problem;
-use super::{AppState, check_declared_length, drain, require_query};
+use super::{AppState, bearer, check_declared_length, drain};
 use crate::Error;
 use crate::geometry::{BrownConrady, Camera};
-use crate::localize::{
-    AxisConvention, Localization, LocalizeOptions, PoseDirections, localize as run_pipeline,
-};
-use crate::scene::SceneId;
+use crate::localize::Localization;
+use crate::service::input;
 
 /// Query-string options.
 #[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
@@ -97,17 +95,6 @@ struct ParsedQuery {
     camera: Camera,
 }
 
-/// Checks the intrinsics at the edge: focal lengths and principal point finite and positive, distortion finite.
-fn camera(fx: f64, fy: f64, cx: f64, cy: f64, distortion: BrownConrady) -> Result<Camera, Error> {
-    if !(cx.is_finite() && cy.is_finite() && cx > 0.0 && cy > 0.0) {
-        return Err(crate::geometry::GeometryError::InvalidIntrinsics(format!(
-            "principal point must be finite and positive, got cx={cx}, cy={cy}"
-        ))
-        .into());
-    }
-    Ok(Camera::pinhole(fx, fy, cx, cy)?.with_distortion(distortion)?)
-}
-
 fn multipart_error(error: axum::extract::multipart::MultipartError, limit_bytes: usize) -> Error {
     if error.status() == StatusCode::PAYLOAD_TOO_LARGE {
         Error::BodyTooLarge { limit_bytes }
@@ -151,7 +138,7 @@ async fn read_multipart(mut form: Multipart, limit_bytes: usize) -> Result<Parse
     let (fx, fy, cx, cy) = (required(0)?, required(1)?, required(2)?, required(3)?);
     let d = |slot: usize| numbers[slot].unwrap_or(0.0);
     let distortion = BrownConrady { k1: d(4), k2: d(5), p1: d(6), p2: d(7), k3: d(8) };
-    Ok(ParsedQuery { image, camera: camera(fx, fy, cx, cy, distortion)? })
+    Ok(ParsedQuery { image, camera: input::camera(fx, fy, cx, cy, distortion)? })
 }
 
 fn read_json(bytes: &[u8]) -> Result<ParsedQuery, Error> {
@@ -162,11 +149,11 @@ fn read_json(bytes: &[u8]) -> Result<ParsedQuery, Error> {
         .map_err(|e| Error::InvalidRequest(format!("image_base64 is not base64: {e}")))?;
     let d = body.distortion.unwrap_or_default();
     let distortion = BrownConrady { k1: d.k1, k2: d.k2, p1: d.p1, p2: d.p2, k3: d.k3 };
-    Ok(ParsedQuery { image, camera: camera(body.fx, body.fy, body.cx, body.cy, distortion)? })
+    Ok(ParsedQuery { image, camera: input::camera(body.fx, body.fy, body.cx, body.cy, distortion)? })
 }
 
 async fn read_query(state: &AppState, headers: &HeaderMap, request: Request) -> Result<ParsedQuery, Error> {
-    let limit_bytes = state.config.max_image_bytes;
+    let limit_bytes = state.service.config.max_image_bytes;
     let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or_default();
     if content_type.starts_with("multipart/form-data") {
         let form = Multipart::from_request(request, state)
@@ -222,77 +209,40 @@ pub async fn localize(
     headers: HeaderMap,
     request: Request,
 ) -> Result<Json<Localization>, Problem> {
+    let service = &state.service;
+    let image_limit = service.config.max_image_bytes;
     // Refusals before the body is read (token, scene, options, overload) drain it first; see `drain`.
-    let admitted = (|| {
-        require_query(&state, &headers)?;
-        let id = SceneId::parse(&scene)?;
-        let scene = state.registry.get(&id)?;
+    let target = service.prepare_localize(bearer(&headers), &scene, || {
         let Query(query) = query.map_err(|e| Error::InvalidRequest(e.body_text()))?;
-        let options = LocalizeOptions {
-            axes: query.axes.as_deref().map(AxisConvention::parse).transpose()?.unwrap_or_default(),
-            directions: query
-                .directions
-                .as_deref()
-                .map(PoseDirections::parse)
-                .transpose()?
-                .unwrap_or_default(),
-        };
-        Ok::<_, Error>((id, scene, options))
-    })();
-    let (id, scene, options) = match admitted {
-        Ok(admitted) => admitted,
+        input::options(query.axes.as_deref(), query.directions.as_deref())
+    });
+    let target = match target {
+        Ok(target) => target,
         Err(error) => {
-            drain(request, state.config.max_image_bytes).await;
+            drain(request, image_limit).await;
             return Err(Problem(error));
         }
     };
-    let count_error = |error: Error| {
-        state.metrics.localize_total.with_label_values(&[id.as_str(), "error"]).inc();
-        state.recent.record_error(id.as_str());
-        Problem(error)
-    };
-    check_declared_length(&headers, state.config.max_image_bytes).map_err(count_error)?;
-    let overloaded = || Error::Overloaded { retry_after_s: state.config.retry_after_s };
+    check_declared_length(&headers, image_limit).map_err(|e| service.localize_failed(&target, e))?;
     // Overload is answered before the body is read when it can be seen then (no upload for nothing); the place
-    // itself is taken after the body has arrived (below), so a slow client never holds a worker or a queue slot.
-    if state.compute.is_full() {
-        drain(request, state.config.max_image_bytes).await;
-        return Err(count_error(overloaded()));
+    // itself is taken after the body has arrived (in `Service::localize`), so a slow client never holds a worker
+    // or a queue slot.
+    if let Err(error) = service.check_capacity(&target) {
+        drain(request, image_limit).await;
+        return Err(Problem(error));
     }
     // Bodies being received hold one of `max_body_reads` places (bounding the bytes buffered) for at most
     // `body_timeout`.
     let Ok(body_place) = state.body_reads.clone().try_acquire_owned() else {
-        drain(request, state.config.max_image_bytes).await;
-        return Err(count_error(overloaded()));
+        drain(request, image_limit).await;
+        return Err(Problem(service.localize_failed(&target, service.overloaded())));
     };
-    let body_timeout = state.config.transport.body_timeout;
+    let body_timeout = service.config.transport.body_timeout;
     let parsed = tokio::time::timeout(body_timeout, read_query(&state, &headers, request))
         .await
         .map_err(|_| Error::BodyTimeout { timeout_ms: body_timeout.as_millis() as u64 })
         .and_then(|parsed| parsed)
-        .map_err(count_error)?;
+        .map_err(|e| service.localize_failed(&target, e))?;
     drop(body_place);
-    let admission = state.compute.admit().map_err(count_error)?;
-    let config = state.config.clone();
-    let scene_id = id.clone();
-    let job = admission.run(move || {
-        run_pipeline(
-            scene_id.as_str(),
-            &scene.model,
-            &parsed.image,
-            &parsed.camera,
-            &options,
-            &config.pipeline,
-        )
-    });
-    let timeout = state.config.request_timeout;
-    let answer = tokio::time::timeout(timeout, job)
-        .await
-        .map_err(|_| Error::Timeout { timeout_ms: timeout.as_millis() as u64 })
-        .and_then(|joined| joined)
-        .and_then(|result| result)
-        .map_err(count_error)?;
-    state.metrics.observe_localization(&answer);
-    state.recent.record(&answer, std::time::SystemTime::now());
-    Ok(Json(answer))
+    Ok(Json(service.localize(target, parsed.image, parsed.camera).await?))
 }

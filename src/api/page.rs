@@ -63,17 +63,5 @@ pub async fn status(
     State(state): State<AppState>,
     headers: HeaderMap,
 ) -> Result<Json<StatusReport>, Problem> {
-    super::require_query(&state, &headers)?;
-    let scenes = state
-        .registry
-        .list()?
-        .iter()
-        .map(|scene| state.recent.scene_status(scene.id.as_str(), &scene.model.contract))
-        .collect();
-    Ok(Json(StatusReport {
-        version: env!("CARGO_PKG_VERSION").into(),
-        uptime_s: state.started.elapsed().as_secs_f64(),
-        recent_capacity: state.recent.capacity(),
-        scenes,
-    }))
+    Ok(Json(state.service.status(super::bearer(&headers))?))
 }

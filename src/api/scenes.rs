@@ -12,10 +12,10 @@ use axum::response::IntoResponse;
 use serde::Serialize;
 
 use super::problem::{Problem, ProblemDetails};
-use super::{AppState, check_declared_length, drain, require_admin, require_query};
+use super::{AppState, bearer, check_declared_length, drain};
 use crate::Error;
 use crate::model::EncoderNotice;
-use crate::scene::{Scene, SceneId};
+use crate::scene::Scene;
 
 /// A registered scene.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
@@ -103,8 +103,7 @@ fn details(scene: &Scene) -> SceneDetails {
     (status = 401, description = "Missing or wrong query token", body = ProblemDetails, content_type = "application/problem+json"),
 ), security((), ("bearer" = [])))]
 pub async fn list(State(state): State<AppState>, headers: HeaderMap) -> Result<Json<SceneList>, Problem> {
-    require_query(&state, &headers)?;
-    let scenes = state.registry.list()?.iter().map(|s| summary(s)).collect();
+    let scenes = state.service.scenes(bearer(&headers))?.iter().map(|s| summary(s)).collect();
     Ok(Json(SceneList { scenes }))
 }
 
@@ -119,8 +118,7 @@ pub async fn show(
     Path(scene): Path<String>,
     headers: HeaderMap,
 ) -> Result<Json<SceneDetails>, Problem> {
-    require_query(&state, &headers)?;
-    let scene = state.registry.get(&SceneId::parse(&scene)?)?;
+    let scene = state.service.scene(bearer(&headers), &scene)?;
     Ok(Json(details(&scene)))
 }
 
@@ -147,28 +145,29 @@ pub async fn register(
     headers: HeaderMap,
     request: Request,
 ) -> Result<impl IntoResponse, Problem> {
-    let limit_bytes = state.config.max_model_bytes;
+    let service = &state.service;
+    let limit_bytes = service.config.max_model_bytes;
     // The token and the id are checked before a byte of the (possibly large) body is read; the refused body is
     // drained up to the query limit only, so clients uploading big models should send `Expect: 100-continue`
     // (curl does above 1 MB) to skip the upload altogether.
-    let checked = require_admin(&state, &headers).and_then(|()| SceneId::parse(&scene));
-    let id = match checked {
+    let id = match service.authorize_upload(bearer(&headers), &scene) {
         Ok(id) => id,
         Err(error) => {
-            drain(request, state.config.max_image_bytes).await;
+            drain(request, service.config.max_image_bytes).await;
             return Err(Problem(error));
         }
     };
     check_declared_length(&headers, limit_bytes)?;
-    // One place per upload from before its body is read until its model is built: uploads are buffered whole
-    // (up to 512 MiB) and building one takes a worker, so their number is bounded (`max_concurrent_uploads`).
-    // Refused, the body is drained like every refusal before it is read (see `drain`), so that the client reads
-    // the 503 rather than a reset connection.
-    let Ok(upload) = state.uploads.clone().try_acquire_owned() else {
-        drain(request, state.config.max_image_bytes).await;
-        return Err(Problem(Error::Overloaded { retry_after_s: state.config.retry_after_s }));
+    // Refused for want of an upload place, the body is drained like every refusal before it is read (see
+    // `drain`), so that the client reads the 503 rather than a reset connection.
+    let place = match service.upload_place() {
+        Ok(place) => place,
+        Err(error) => {
+            drain(request, service.config.max_image_bytes).await;
+            return Err(Problem(error));
+        }
     };
-    let timeout = state.config.transport.upload_timeout;
+    let timeout = service.config.transport.upload_timeout;
     let bytes = tokio::time::timeout(timeout, Bytes::from_request(request, &state))
         .await
         .map_err(|_| Error::BodyTimeout { timeout_ms: timeout.as_millis() as u64 })?
@@ -179,27 +178,9 @@ pub async fn register(
                 Error::InvalidRequest(format!("cannot read body: {}", e.body_text()))
             }
         })?;
-    let registry = state.registry.clone();
-    let result = state.compute.run(move || registry.register(id, &bytes)).await.and_then(|r| r);
-    drop(upload);
-    let counter = |operation: &str, outcome: &str| {
-        state.metrics.scene_operations_total.with_label_values(&[operation, outcome]).inc();
-    };
-    match result {
-        Ok((scene, replaced)) => {
-            counter(if replaced { "replace" } else { "register" }, "ok");
-            // Positions in the old map mean nothing in the new one.
-            state.recent.forget(scene.id.as_str());
-            state.metrics.scenes_loaded.set(state.registry.len() as i64);
-            tracing::info!(scene = %scene.id, replaced, sha256 = scene.info.sha256, "scene registered");
-            let status = if replaced { StatusCode::OK } else { StatusCode::CREATED };
-            Ok((status, Json(details(&scene))))
-        }
-        Err(error) => {
-            counter("register", "error");
-            Err(Problem(error))
-        }
-    }
+    let (scene, replaced) = service.register(place, id, bytes).await?;
+    let status = if replaced { StatusCode::OK } else { StatusCode::CREATED };
+    Ok((status, Json(details(&scene))))
 }
 
 /// Deletes a scene (its file too).
@@ -214,14 +195,7 @@ pub async fn remove(
     Path(scene): Path<String>,
     headers: HeaderMap,
 ) -> Result<StatusCode, Problem> {
-    require_admin(&state, &headers)?;
-    let id = SceneId::parse(&scene)?;
-    state.registry.remove(&id)?;
-    state.metrics.forget_scene(id.as_str());
-    state.recent.forget(id.as_str());
-    state.metrics.scenes_loaded.set(state.registry.len() as i64);
-    state.metrics.scene_operations_total.with_label_values(&["delete", "ok"]).inc();
-    tracing::info!(scene = %id, "scene deleted");
+    state.service.remove(bearer(&headers), &scene)?;
     Ok(StatusCode::NO_CONTENT)
 }
 

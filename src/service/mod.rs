@@ -1,0 +1,106 @@
+//! The transport-free service: what every entry point calls. HTTP (`api`), the CLI and any later transport
+//! extract their inputs, call one method here and map its result; none of them repeats a check, a metric or a
+//! bound.
+//!
+//! It owns opening the state ([`Service::open`]: the scenes folder, the registry, metrics, the bounded compute
+//! pool), authorization on token strings ([`Scope`]), the validated inputs of a query ([`input`]), localize with
+//! admission, its time limit, metrics and the status page's record ([`Service::localize`]), and the scene
+//! operations with their bookkeeping. Wire formats (JSON schemas, multipart, protobuf) stay with their transports.
+
+mod auth;
+pub mod input;
+mod localize;
+mod scenes;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use tokio::sync::Semaphore;
+
+use crate::Error;
+use crate::compute::ComputePool;
+use crate::config::{ScenesFolder, ServeConfig};
+use crate::metrics::Metrics;
+use crate::scene::{SceneRegistry, SceneStore, bundled};
+use crate::status::RecentAnswers;
+
+pub use auth::Scope;
+pub use localize::LocalizeTarget;
+pub use scenes::UploadPlace;
+
+/// The state every transport shares. Cheap to clone (handles).
+#[derive(Debug, Clone)]
+pub struct Service {
+    /// Registered scenes.
+    pub registry: Arc<SceneRegistry>,
+    /// Bounded blocking pool for CPU work.
+    pub compute: ComputePool,
+    /// Metrics.
+    pub metrics: Metrics,
+    /// Validated configuration.
+    pub config: Arc<ServeConfig>,
+    /// Set when shutdown begins: readiness turns false while in-flight requests drain.
+    pub draining: Arc<AtomicBool>,
+    /// The status page's counts and recent answers per scene.
+    pub recent: Arc<RecentAnswers>,
+    /// When the service was opened (the status page's uptime).
+    pub started: Instant,
+    /// Places for scene uploads being received or built (`max_concurrent_uploads`).
+    uploads: Arc<Semaphore>,
+}
+
+impl Service {
+    /// Opens the scenes folder (the default one is created and seeded on first use) and loads its scenes; scenes
+    /// that fail to load are logged and skipped, but a runtime that cannot start stops the server.
+    pub fn open(config: ServeConfig) -> Result<Self, Error> {
+        if config.inference.kind == crate::model::BackendKind::Tract {
+            crate::model::set_inference_threads(config.inference.threads);
+        }
+        let scenes_dir = match &config.scenes {
+            ScenesFolder::Named(dir) => dir.clone(),
+            ScenesFolder::Default => {
+                let dir = bundled::default_scenes_dir(|key| std::env::var_os(key))?;
+                let seeded = bundled::seed_new_folder(&dir)?;
+                if !seeded.is_empty() {
+                    tracing::info!(folder = %dir.display(), scenes = ?seeded, "new scenes folder: the bundled demo scenes copied in");
+                }
+                dir
+            }
+        };
+        let store = SceneStore::open(scenes_dir)?;
+        let (registry, failures) = SceneRegistry::open(store, config.inference.clone())?;
+        // A scene that does not load is skipped, but a runtime that cannot start (no ONNX Runtime library, no
+        // CUDA provider) would fail every scene: that stops the server instead of serving nothing.
+        if let Some((id, error)) = failures.iter().find(|(_, e)| e.code() == "invalid_config") {
+            return Err(Error::Config(format!("scene {id}: {error}")));
+        }
+        for (id, error) in failures {
+            tracing::error!(scene = %id, code = error.code(), %error, "scene not loaded");
+        }
+        let metrics = Metrics::new();
+        metrics.scenes_loaded.set(registry.len() as i64);
+        let compute =
+            ComputePool::new(config.workers, config.queue_depth, config.retry_after_s, metrics.clone());
+        Ok(Self {
+            registry: Arc::new(registry),
+            compute,
+            metrics,
+            recent: Arc::new(RecentAnswers::new(config.recent_answers)),
+            started: Instant::now(),
+            uploads: Arc::new(Semaphore::new(config.transport.max_concurrent_uploads)),
+            config: Arc::new(config),
+            draining: Arc::new(AtomicBool::new(false)),
+        })
+    }
+
+    /// Whether shutdown has begun (readiness is then false).
+    pub fn is_draining(&self) -> bool {
+        self.draining.load(Ordering::SeqCst)
+    }
+
+    /// Marks the start of shutdown.
+    pub fn begin_draining(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+    }
+}
