@@ -1,7 +1,7 @@
 # The ascore server with the bundled demo scenes.
 #
 #   docker build -t ascore .
-#   docker run -p 8080:8080 -v ascore-scenes:/scenes -e ASCORE_ADMIN_TOKEN=... ascore
+#   docker run -p 8080:8080 -p 50051:50051 -v ascore-scenes:/scenes -e ASCORE_ADMIN_TOKEN=... ascore
 #
 # The last stage (`runtime`) builds the binary in the `build` stage, with the build step tests/run.sh (CI) runs.
 # To package a binary built outside Docker instead (cargo build --release --locked --bin ascore, on a glibc no
@@ -16,7 +16,8 @@
 
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
-COPY Cargo.toml Cargo.lock ./
+COPY Cargo.toml Cargo.lock build.rs ./
+COPY proto proto
 COPY src src
 COPY models models
 COPY benches benches
@@ -31,8 +32,8 @@ USER ascore
 VOLUME /scenes
 # docker stop sends SIGTERM, then SIGKILL after 10 s: the server stops accepting, gives requests in flight 8 s
 # (drain_timeout_ms) and exits 0 inside that grace period.
-ENV ASCORE_LISTEN=0.0.0.0:8080 ASCORE_SCENES=/scenes ASCORE_DRAIN_TIMEOUT_MS=8000
-EXPOSE 8080
+ENV ASCORE_LISTEN=0.0.0.0:8080 ASCORE_GRPC_LISTEN=0.0.0.0:50051 ASCORE_SCENES=/scenes ASCORE_DRAIN_TIMEOUT_MS=8000
+EXPOSE 8080 50051
 HEALTHCHECK --interval=30s --timeout=6s --start-period=20s CMD ["/usr/local/bin/ascore", "health", "--address", "127.0.0.1:8080"]
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["/usr/local/bin/ascore"]

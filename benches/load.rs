@@ -8,6 +8,8 @@
 //!    multipart (`image`, `fx`, `fy`, `cx`, `cy`): end-to-end latency and its ratios to (a);
 //! c. `--concurrency` clients at once (threads, each its own blocking reqwest client): throughput, p50, p99,
 //!    non-200 answers;
+//! b'. the same frames over gRPC (`ascore serve --grpc-listen`, `ascore.v1.Localizer/Localize` with a tonic
+//!    client, one after another on one channel): end-to-end latency and its ratios to (a), next to HTTP's;
 //! d. the server process's memory: VmRSS idle before and after registration, VmHWM (peak) after registration
 //!    and after the load, from /proc/PID/status (Linux only).
 //!
@@ -258,12 +260,13 @@ fn run_in_process(model_bytes: &[u8], jpegs: &[Vec<u8>], camera: &Camera) -> Out
 
 /// The server under test: the `ascore` binary as a child process, or the library's router in this process.
 enum Server {
-    Child { child: Child, address: SocketAddr, binary: PathBuf },
+    Child { child: Child, address: SocketAddr, grpc: SocketAddr, binary: PathBuf },
     InProcess(InProcessServer),
 }
 
 struct InProcessServer {
     address: SocketAddr,
+    grpc: SocketAddr,
     _dir: tempfile::TempDir,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -314,10 +317,18 @@ fn server_binary(explicit: Option<&Path>) -> Outcome<PathBuf> {
     })
 }
 
+/// A loopback port free now (bound and released; another process could take it before the server does).
+fn free_port() -> Outcome<SocketAddr> {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
+    listener.local_addr().map_err(|e| e.to_string())
+}
+
 impl Server {
     fn start_child(binary: PathBuf, scenes: &Path, workers: Option<usize>) -> Outcome<Self> {
+        let grpc = free_port()?;
         let mut command = Command::new(&binary);
         command.args(["serve", "--listen", "127.0.0.1:0", "--scenes"]).arg(scenes);
+        command.args(["--grpc-listen", &grpc.to_string()]);
         if let Some(workers) = workers {
             command.args(["--workers", &workers.to_string()]);
         }
@@ -341,7 +352,7 @@ impl Server {
                     continue;
                 }
                 let text = String::from_utf8_lossy(&line);
-                if let Some(rest) = text.split("address=").nth(1) {
+                if let Some(rest) = text.split("address=").nth(1).filter(|_| !text.contains("gRPC")) {
                     let address: String = rest.chars().take_while(|c| !c.is_whitespace()).collect();
                     let _ = sender.send(address);
                 } else if text.contains("ERROR") {
@@ -357,7 +368,7 @@ impl Server {
             .trim_end_matches(|c: char| !c.is_ascii_digit())
             .parse()
             .map_err(|e| format!("server address {address:?}: {e}"))?;
-        Ok(Server::Child { child, address, binary })
+        Ok(Server::Child { child, address, grpc, binary })
     }
 
     fn start_in_process(workers: Option<usize>) -> Outcome<Self> {
@@ -371,23 +382,42 @@ impl Server {
         };
         let config = ServeConfig::from_raw(raw).map_err(|e| e.to_string())?;
         let state = ascore::api::AppState::open(config).map_err(|e| e.to_string())?;
-        let listener = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
-        listener.set_nonblocking(true).map_err(|e| e.to_string())?;
+        let bind = || -> Outcome<std::net::TcpListener> {
+            let listener = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
+            listener.set_nonblocking(true).map_err(|e| e.to_string())?;
+            Ok(listener)
+        };
+        let (listener, grpc_listener) = (bind()?, bind()?);
         let address = listener.local_addr().map_err(|e| e.to_string())?;
+        let grpc = grpc_listener.local_addr().map_err(|e| e.to_string())?;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let thread = std::thread::spawn(move || {
             let runtime =
                 tokio::runtime::Builder::new_multi_thread().enable_all().build().expect("tokio runtime");
             runtime.block_on(async move {
+                let (grpc_stop, grpc_stopped) = tokio::sync::oneshot::channel::<()>();
+                let grpc_listener = tokio::net::TcpListener::from_std(grpc_listener).expect("tokio listener");
+                let grpc =
+                    tokio::spawn(ascore::grpc::serve(state.service.clone(), grpc_listener, async move {
+                        let _ = grpc_stopped.await;
+                    }));
                 let listener = tokio::net::TcpListener::from_std(listener).expect("tokio listener");
                 ascore::api::serve(state, listener, async move {
                     let _ = stopped.await;
+                    let _ = grpc_stop.send(());
                 })
                 .await
                 .expect("in-process server");
+                grpc.await.expect("gRPC task").expect("in-process gRPC server");
             });
         });
-        Ok(Server::InProcess(InProcessServer { address, _dir: dir, stop: Some(stop), thread: Some(thread) }))
+        Ok(Server::InProcess(InProcessServer {
+            address,
+            grpc,
+            _dir: dir,
+            stop: Some(stop),
+            thread: Some(thread),
+        }))
     }
 
     fn address(&self) -> SocketAddr {
@@ -399,6 +429,13 @@ impl Server {
 
     fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.address())
+    }
+
+    fn grpc_address(&self) -> SocketAddr {
+        match self {
+            Server::Child { grpc, .. } => *grpc,
+            Server::InProcess(server) => server.grpc,
+        }
     }
 
     /// /proc/PID/status of the server (this process when in process).
@@ -484,6 +521,57 @@ fn run_sequential(server: &Server, jpegs: &[Vec<u8>]) -> Outcome<Sequential> {
         }
     }
     Ok(out)
+}
+
+/// Part b': the same frames over gRPC, one after another on one channel (after one warm-up call).
+fn run_sequential_grpc(server: &Server, jpegs: &[Vec<u8>]) -> Outcome<Sequential> {
+    use ascore::grpc::proto::{LocalizeRequest, localizer_client::LocalizerClient};
+    let runtime =
+        tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
+    let uri = format!("http://{}", server.grpc_address());
+    runtime.block_on(async {
+        let mut client = None;
+        for _ in 0..100 {
+            // The child logs its HTTP address first; give its gRPC port a moment.
+            match LocalizerClient::connect(uri.clone()).await {
+                Ok(connected) => {
+                    client = Some(connected);
+                    break;
+                }
+                Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
+            }
+        }
+        let mut client = client.ok_or_else(|| format!("no gRPC server at {uri}"))?;
+        let [fx, fy, cx, cy] = INTRINSICS;
+        let request = |jpeg: &[u8]| LocalizeRequest {
+            scene: SCENE.into(),
+            image: jpeg.to_vec(),
+            fx,
+            fy,
+            cx,
+            cy,
+            ..LocalizeRequest::default()
+        };
+        client.localize(request(&jpegs[0])).await.map_err(|e| format!("gRPC warm-up: {e}"))?;
+        let mut out =
+            Sequential { latency_ms: Vec::new(), server_total_ms: Vec::new(), localized: 0, non_200: 0 };
+        for jpeg in jpegs {
+            let message = request(jpeg);
+            let started = Instant::now();
+            match client.localize(message).await {
+                Ok(answer) => {
+                    out.latency_ms.push(ms(started.elapsed()));
+                    let answer = answer.into_inner();
+                    out.localized += usize::from(answer.localized);
+                    if let Some(timings) = answer.timings_ms {
+                        out.server_total_ms.push(timings.total);
+                    }
+                }
+                Err(_) => out.non_200 += 1,
+            }
+        }
+        Ok(out)
+    })
 }
 
 /// Part c: `clients` threads at once, each with its own client.
@@ -631,6 +719,7 @@ fn run(args: &Args) -> Outcome<()> {
     let rss_registered = server.memory_mib("VmRSS");
     let hwm_registered = server.memory_mib("VmHWM");
     let sequential = run_sequential(&server, &jpegs)?;
+    let sequential_grpc = run_sequential_grpc(&server, &jpegs)?;
 
     eprintln!("== c. {} concurrent clients x {} requests", args.concurrency, args.requests_per_client);
     let jpegs = Arc::new(jpegs);
@@ -654,6 +743,8 @@ fn run(args: &Args) -> Outcome<()> {
     let p95 = |s: &Stats| s.p95;
     let http_over_pipeline = ratio(http, pipeline, median);
     let http_over_inference = ratio(http, inference, median);
+    let grpc = Stats::of(&sequential_grpc.latency_ms);
+    let grpc_over_inference = ratio(grpc, inference, median);
 
     println!();
     println!(
@@ -683,6 +774,8 @@ fn run(args: &Args) -> Outcome<()> {
     row("   stage RANSAC", Stats::of(&local.stage_ransac_ms));
     row("b. HTTP end to end, 1 client, sequential", http);
     row("   server-side pipeline total of those requests", server_total);
+    row("b'. gRPC end to end (Localize), 1 client, sequential", grpc);
+    row("   server-side pipeline total of those calls", Stats::of(&sequential_grpc.server_total_ms));
     row(&format!("c. HTTP end to end, {} concurrent clients", concurrent.clients), loaded);
     println!();
     println!("| ratio | median | p95 |");
@@ -697,6 +790,16 @@ fn run(args: &Args) -> Outcome<()> {
         "| HTTP / inference alone (issue 4: overhead at most 10 %, i.e. <= 1.10) | {} | {} |",
         fmt_ratio(http_over_inference),
         fmt_ratio(ratio(http, inference, p95))
+    );
+    println!(
+        "| gRPC / inference alone | {} | {} |",
+        fmt_ratio(grpc_over_inference),
+        fmt_ratio(ratio(grpc, inference, p95))
+    );
+    println!(
+        "| gRPC / in-process pipeline | {} | {} |",
+        fmt_ratio(ratio(grpc, pipeline, median)),
+        fmt_ratio(ratio(grpc, pipeline, p95))
     );
     println!(
         "| HTTP / server-side pipeline total (transport + multipart + queueing) | {} | {} |",
@@ -717,10 +820,12 @@ fn run(args: &Args) -> Outcome<()> {
         concurrent.transport_errors
     );
     println!(
-        "localized: in process {}/{}, HTTP {}/{}; model load in process {:.0} ms, registration over HTTP {:.0} ms",
+        "localized: in process {}/{}, HTTP {}/{}, gRPC {}/{}; model load in process {:.0} ms, registration over HTTP {:.0} ms",
         local.localized,
         frames.len(),
         sequential.localized,
+        frames.len(),
+        sequential_grpc.localized,
         frames.len(),
         local.model_load_ms,
         register_ms
@@ -782,7 +887,15 @@ fn run(args: &Args) -> Outcome<()> {
                 "localized": sequential.localized,
                 "non_200": sequential.non_200,
             },
+            "grpc_sequential": {
+                "latency_ms": stats_json(grpc),
+                "server_total_ms": stats_json(Stats::of(&sequential_grpc.server_total_ms)),
+                "localized": sequential_grpc.localized,
+                "errors": sequential_grpc.non_200,
+            },
             "ratios": {
+                "grpc_over_inference_median": grpc_over_inference,
+                "grpc_over_pipeline_median": ratio(grpc, pipeline, median),
                 "http_over_pipeline_median": http_over_pipeline,
                 "http_over_pipeline_p95": ratio(http, pipeline, p95),
                 "http_over_inference_median": http_over_inference,
@@ -818,7 +931,8 @@ fn run(args: &Args) -> Outcome<()> {
         eprintln!("wrote {}", path.display());
     }
 
-    let failed = sequential.non_200 + concurrent.non_200 + concurrent.transport_errors;
+    let failed =
+        sequential.non_200 + sequential_grpc.non_200 + concurrent.non_200 + concurrent.transport_errors;
     if failed > 0 {
         return Err(format!("{failed} request(s) were not answered with 200"));
     }

@@ -34,6 +34,9 @@ enum Command {
         /// Listen address, ADDR:PORT (default 127.0.0.1:8080) [env: ASCORE_LISTEN].
         #[arg(long)]
         listen: Option<String>,
+        /// gRPC listen address, ADDR:PORT (default: none, gRPC off) [env: ASCORE_GRPC_LISTEN].
+        #[arg(long)]
+        grpc_listen: Option<String>,
         /// Scene directory (default: $XDG_DATA_HOME/ascore/scenes or ~/.local/share/ascore/scenes, created on first
         /// start with the bundled demo scenes) [env: ASCORE_SCENES].
         #[arg(long)]
@@ -198,7 +201,7 @@ fn serve(config_file: Option<PathBuf>, flags: RawConfig) -> Result<(), crate::Er
     let file = config_file.as_deref().map(RawConfig::from_file).transpose()?.unwrap_or_default();
     let env = RawConfig::from_env(|key| std::env::var(key).ok())?;
     let config = ServeConfig::from_raw(file.overridden_by(env).overridden_by(flags))?;
-    let listen = config.listen;
+    let (listen, grpc_listen) = (config.listen, config.grpc_listen);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -207,10 +210,33 @@ fn serve(config_file: Option<PathBuf>, flags: RawConfig) -> Result<(), crate::Er
         let state = tokio::task::spawn_blocking(move || AppState::open(config))
             .await
             .map_err(|e| crate::Error::Internal(e.to_string()))??;
-        let listener = tokio::net::TcpListener::bind(listen)
-            .await
-            .map_err(|e| crate::Error::io(listen.to_string(), e))?;
-        crate::api::serve(state, listener, shutdown_signal()).await
+        let bind = |address: std::net::SocketAddr| async move {
+            tokio::net::TcpListener::bind(address).await.map_err(|e| crate::Error::io(address.to_string(), e))
+        };
+        let listener = bind(listen).await?;
+        // One signal stops both transports; each drains its own calls within drain_timeout_ms.
+        let (stop, stopped) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            shutdown_signal().await;
+            let _ = stop.send(true);
+        });
+        let when_stopped = |mut stopped: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = stopped.wait_for(|stop| *stop).await;
+        };
+        let grpc = match grpc_listen {
+            Some(address) => {
+                let listener = bind(address).await?;
+                let service = state.service.clone();
+                Some(tokio::spawn(crate::grpc::serve(service, listener, when_stopped(stopped.clone()))))
+            }
+            None => None,
+        };
+        let http = crate::api::serve(state, listener, when_stopped(stopped)).await;
+        let grpc = match grpc {
+            Some(task) => task.await.map_err(|e| crate::Error::Internal(e.to_string()))?,
+            None => Ok(()),
+        };
+        http.and(grpc)
     });
     // A pipeline still running on a blocking thread (its request was cut off by the drain's deadline) must not
     // hold the exit: dropping the runtime would wait for it.
@@ -430,9 +456,16 @@ fn health(address: &str) -> Result<(), crate::Error> {
 /// Runs the parsed command line.
 pub fn run(cli: Cli) -> ExitCode {
     match cli.command {
-        Command::Serve { config, listen, scenes, workers, backend } => report(serve(
+        Command::Serve { config, listen, grpc_listen, scenes, workers, backend } => report(serve(
             config,
-            RawConfig { listen, scenes, workers, inference_backend: backend, ..RawConfig::default() },
+            RawConfig {
+                listen,
+                grpc_listen,
+                scenes,
+                workers,
+                inference_backend: backend,
+                ..RawConfig::default()
+            },
         )),
         Command::Localize { scene, image, intrinsics, axes } => {
             report(localize_once(&scene, &image, &intrinsics, &axes))

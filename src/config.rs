@@ -26,6 +26,8 @@ pub const DEFAULT_CONFIDENCE: ConfidenceModel =
 pub struct RawConfig {
     /// Listen address, `ADDR:PORT`.
     pub listen: Option<String>,
+    /// gRPC listen address, `ADDR:PORT` (default: none, gRPC off).
+    pub grpc_listen: Option<String>,
     /// Scene directory.
     pub scenes: Option<PathBuf>,
     /// Bearer token for scene management (`ASCORE_ADMIN_TOKEN`); without one, management is refused.
@@ -118,6 +120,7 @@ impl RawConfig {
         }
         Ok(Self {
             listen: get("ASCORE_LISTEN"),
+            grpc_listen: get("ASCORE_GRPC_LISTEN"),
             scenes: get("ASCORE_SCENES").map(PathBuf::from),
             admin_token: get("ASCORE_ADMIN_TOKEN"),
             query_token: get("ASCORE_QUERY_TOKEN"),
@@ -158,6 +161,7 @@ impl RawConfig {
     pub fn overridden_by(self, over: RawConfig) -> Self {
         Self {
             listen: over.listen.or(self.listen),
+            grpc_listen: over.grpc_listen.or(self.grpc_listen),
             scenes: over.scenes.or(self.scenes),
             admin_token: over.admin_token.or(self.admin_token),
             query_token: over.query_token.or(self.query_token),
@@ -211,6 +215,8 @@ pub enum ScenesFolder {
 pub struct ServeConfig {
     /// Listen address.
     pub listen: SocketAddr,
+    /// gRPC's listen address; `None` serves no gRPC.
+    pub grpc_listen: Option<SocketAddr>,
     /// Where the scenes are kept.
     pub scenes: ScenesFolder,
     /// Management token; `None` refuses management.
@@ -369,8 +375,21 @@ impl ServeConfig {
         {
             return Err(Error::Config("confidence coefficients must be finite".into()));
         }
+        let grpc_listen = raw
+            .grpc_listen
+            .map(|text| {
+                text.parse::<SocketAddr>()
+                    .map_err(|e| Error::Config(format!("grpc_listen {text:?} is not ADDR:PORT: {e}")))
+            })
+            .transpose()?;
+        if grpc_listen.is_some_and(|grpc| grpc == listen && grpc.port() != 0) {
+            return Err(Error::Config(format!(
+                "grpc_listen and listen are both {listen}: give gRPC its own port"
+            )));
+        }
         Ok(Self {
             listen,
+            grpc_listen,
             scenes: raw.scenes.map_or(ScenesFolder::Default, ScenesFolder::Named),
             admin_token: token(raw.admin_token, "admin_token (ASCORE_ADMIN_TOKEN)")?,
             query_token: token(raw.query_token, "query_token (ASCORE_QUERY_TOKEN)")?,

@@ -16,6 +16,7 @@ pub mod decode;
 mod error;
 pub mod eval;
 pub mod geometry;
+pub mod grpc;
 pub mod localize;
 pub mod metrics;
 pub mod model;

@@ -13,6 +13,9 @@ use crate::localize::Localization;
 /// Pipeline stages timed per query (the `stage` label).
 pub const STAGES: [&str; 5] = ["decode", "preprocess", "inference", "ransac", "total"];
 
+/// The transports a query arrives by (the `transport` label).
+pub const TRANSPORTS: [&str; 2] = ["http", "grpc"];
+
 /// Why a query was not localized (the `reason` label): the answer's `reason.code` values.
 pub const NOT_LOCALIZED_REASONS: [&str; 5] =
     ["no_valid_coordinates", "too_few_correspondences", "no_hypothesis", "too_few_inliers", "low_confidence"];
@@ -27,7 +30,8 @@ pub struct Metrics {
     registry: Registry,
     /// `ascore_localize_stage_duration_seconds{scene, stage}`.
     pub stage_seconds: HistogramVec,
-    /// `ascore_localize_requests_total{scene, outcome}`; outcome `localized`, `not_localized` or `error`.
+    /// `ascore_localize_requests_total{scene, outcome, transport}`; outcome `localized`, `not_localized` or
+    /// `error`, transport `http` or `grpc`.
     pub localize_total: IntCounterVec,
     /// `ascore_localize_inlier_ratio{scene}` of localized queries.
     pub inlier_ratio: HistogramVec,
@@ -38,6 +42,8 @@ pub struct Metrics {
     pub not_localized_total: IntCounterVec,
     /// `ascore_http_errors_total{code}`: problem responses by stable code.
     pub errors_total: IntCounterVec,
+    /// `ascore_grpc_errors_total{code}`: gRPC calls ended with an error status, by stable code.
+    pub grpc_errors_total: IntCounterVec,
     /// `ascore_scene_operations_total{operation, outcome}`; operation `register`, `replace`, `delete`.
     pub scene_operations_total: IntCounterVec,
     /// `ascore_scenes_loaded`.
@@ -78,8 +84,11 @@ impl Metrics {
                 localize_total: registered(
                     &registry,
                     IntCounterVec::new(
-                        Opts::new("ascore_localize_requests_total", "Localize queries by scene and outcome."),
-                        &["scene", "outcome"],
+                        Opts::new(
+                            "ascore_localize_requests_total",
+                            "Localize queries by scene, outcome and transport.",
+                        ),
+                        &["scene", "outcome", "transport"],
                     )?,
                 ),
                 inlier_ratio: registered(
@@ -121,6 +130,13 @@ impl Metrics {
                         &["code"],
                     )?,
                 ),
+                grpc_errors_total: registered(
+                    &registry,
+                    IntCounterVec::new(
+                        Opts::new("ascore_grpc_errors_total", "gRPC error statuses by code."),
+                        &["code"],
+                    )?,
+                ),
                 scene_operations_total: registered(
                     &registry,
                     IntCounterVec::new(
@@ -153,14 +169,14 @@ impl Metrics {
         build().unwrap_or_else(|e| unreachable!("metric definitions are valid: {e}"))
     }
 
-    /// Records a localize answer.
-    pub fn observe_localization(&self, answer: &Localization) {
+    /// Records a localize answer that came by `transport` (one of [`TRANSPORTS`]).
+    pub fn observe_localization(&self, answer: &Localization, transport: &str) {
         let t = &answer.timings_ms;
         for (stage, value_ms) in STAGES.iter().zip([t.decode, t.preprocess, t.inference, t.ransac, t.total]) {
             self.stage_seconds.with_label_values(&[answer.scene.as_str(), stage]).observe(value_ms / 1e3);
         }
         let outcome = if answer.localized { "localized" } else { "not_localized" };
-        self.localize_total.with_label_values(&[answer.scene.as_str(), outcome]).inc();
+        self.localize_total.with_label_values(&[answer.scene.as_str(), outcome, transport]).inc();
         if answer.localized {
             self.inlier_ratio.with_label_values(&[answer.scene.as_str()]).observe(answer.inlier_ratio);
         }
@@ -177,7 +193,9 @@ impl Metrics {
             let _ = self.stage_seconds.remove_label_values(&[scene, stage]);
         }
         for outcome in ["localized", "not_localized", "error"] {
-            let _ = self.localize_total.remove_label_values(&[scene, outcome]);
+            for transport in TRANSPORTS {
+                let _ = self.localize_total.remove_label_values(&[scene, outcome, transport]);
+            }
         }
         let _ = self.inlier_ratio.remove_label_values(&[scene]);
         let _ = self.confidence.remove_label_values(&[scene]);

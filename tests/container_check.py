@@ -11,7 +11,7 @@ buildah from the release binary and run as `docker run` would run it.
    models and the stripped release binary; the image's size is printed.
 4. Run, in a network namespace of its own (its 127.0.0.1:8080 is not the host's): the image's entrypoint and
    command as the image's user, with an admin token. Checks: it runs as a non-root user, answers /readyz with the
-   bundled scenes, localizes a real RedKitchen frame, registers a scene into /scenes and deletes it (the user
+   bundled scenes and gRPC health on port 50051, localizes a real RedKitchen frame, registers a scene into /scenes and deletes it (the user
    can write the volume), the image's HEALTHCHECK command succeeds (and fails once the server is gone), and
    SIGTERM to the server (docker stop's signal to PID 1) while a query is in flight lets the query finish and
    exits 0. The start-up time (process start to /readyz 200) is printed.
@@ -84,13 +84,23 @@ def build_inputs(depinfo: Path) -> set[str]:
     entries = depinfo.read_text().split(":", 1)[1].split()
     main = next(e for e in entries if e.endswith("/src/main.rs"))
     checkout = main[: -len("src/main.rs")]
-    inputs = {e[len(checkout) :] for e in entries if e.startswith(checkout)}
+    # Generated files (the build script's OUT_DIR under target/) are made by the build, not copied into it; the
+    # build script and its inputs (build.rs, proto/) are in the list as cargo records them.
+    inputs = {
+        e[len(checkout) :]
+        for e in entries
+        if e.startswith(checkout) and not e[len(checkout) :].startswith("target/") and "/build/" not in e
+    }
     inputs |= {"Cargo.toml", "Cargo.lock"}
+    # Targets the manifest names must exist for cargo to read it, even those the release build does not build.
+    folders = {"bin": "src/bin", "bench": "benches", "test": "tests", "example": "examples"}
     for section in ("lib", "bin", "bench", "test", "example"):
         targets = manifest.get(section, [])
         for target in targets if isinstance(targets, list) else [targets]:
             if "path" in target:
                 inputs.add(target["path"])
+            elif section in folders:
+                inputs.add(f"{folders[section]}/{target['name']}.rs")
     return inputs
 
 
@@ -251,6 +261,20 @@ def slow_query(body: bytes, content_type: str, pid: int) -> int:
     return int(match.group(1)) if match else 0
 
 
+def grpc_serving(address: str) -> bool:
+    """The standard gRPC health check of the server as a whole (grpcio, installed by the test command)."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    import grpc
+
+    with grpc.insecure_channel(address) as channel:
+        try:
+            answer = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=""), timeout=10)
+        except grpc.RpcError:
+            return False
+    return answer.status == health_pb2.HealthCheckResponse.SERVING
+
+
 def uid_of(pid: int) -> int:
     line = next(x for x in Path(f"/proc/{pid}/status").read_text().splitlines() if x.startswith("Uid:"))
     return int(line.split()[1])
@@ -307,6 +331,7 @@ def serve_image(run_prefix, container, probe, command, health, log, checks: Chec
         checks.check(status == 201, f"the image's user registers a scene into /scenes ({status} {detail[:300]})")
         status, _ = fetch("http://127.0.0.1:8080/v1/scenes/copy", "DELETE", None, admin)
         checks.check(status == 204, "and deletes it")
+        checks.check(grpc_serving("127.0.0.1:50051"), "gRPC on the image's port 50051: health SERVING")
         healthy = subprocess.run([*run_prefix, probe, "--", *health[1:]], check=False, capture_output=True, text=True)
         checks.check(healthy.returncode == 0, f"the HEALTHCHECK command succeeds {healthy.stderr.strip()[-200:]}")
         in_flight = slow_query(body, content_type, pid)
@@ -325,13 +350,24 @@ def serve_image(run_prefix, container, probe, command, health, log, checks: Chec
             print(log.read()[-4000:])
 
 
+def ports_free(*ports: int) -> bool:
+    for port in ports:
+        with socket.socket() as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ascore", type=Path, required=True, help="the release binary (its .d file beside it)")
     parser.add_argument("--cache", type=Path, required=True, help="base image and image store, outside the clone")
     parser.add_argument("--run-in-namespace", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--storage", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    storage = args.cache / "storage"
+    storage = args.storage or args.cache / "storage"
     checks = Checks()
     if args.run_in_namespace:
         run_image(storage, checks)
@@ -346,19 +382,36 @@ def main() -> int:
         return SKIPPED
     args.cache.mkdir(parents=True, exist_ok=True)
     try:
-        import_base(storage, base_tarball(args.cache))
+        tarball = base_tarball(args.cache)
     except subprocess.CalledProcessError as error:
-        print(f"container image not built: the base image could not be made ({error})")
+        print(f"container image not built: debootstrap could not make the base image ({error})")
         return SKIPPED
+    try:
+        import_base(storage, tarball)
+    except subprocess.CalledProcessError:
+        # A kernel or file system without overlay mounts for buildah: its vfs driver copies layers instead.
+        os.environ["ASCORE_BUILDAH_DRIVER"] = "vfs"
+        storage = args.cache / "storage-vfs"
+        print("buildah: the overlay driver does not work here; using vfs")
+        import_base(storage, tarball)
     work = Path(tempfile.mkdtemp(prefix="ascore-container-"))
     namespace = f"ascore-container-{os.getpid()}"
     try:
         if not build_image(storage, args.ascore, work, checks):
             return 1
-        subprocess.run(["ip", "netns", "add", namespace], check=True)
-        subprocess.run(["ip", "-n", namespace, "link", "set", "lo", "up"], check=True)
-        inside = ["ip", "netns", "exec", namespace, sys.executable, __file__, "--run-in-namespace"]
-        ran = subprocess.run([*inside, "--ascore", str(args.ascore), "--cache", str(args.cache)], check=False)
+        itself = [sys.executable, __file__, "--run-in-namespace", "--ascore", str(args.ascore)]
+        itself += ["--cache", str(args.cache), "--storage", str(storage)]
+        made = subprocess.run(["ip", "netns", "add", namespace], check=False, capture_output=True, text=True)
+        if made.returncode == 0:
+            subprocess.run(["ip", "-n", namespace, "link", "set", "lo", "up"], check=True)
+            ran = subprocess.run(["ip", "netns", "exec", namespace, *itself], check=False)
+        elif ports_free(8080, 50051):
+            # No network namespaces here: the image's ports on the host's loopback, free at the moment.
+            print(f"no network namespace ({made.stderr.strip()}): running on the host's ports 8080 and 50051")
+            ran = subprocess.run(itself, check=False)
+        else:
+            print(f"container image not run: no network namespace ({made.stderr.strip()}) and 8080 or 50051 taken")
+            return SKIPPED
         if ran.returncode != 0:
             return 1
     finally:

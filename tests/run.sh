@@ -97,9 +97,15 @@ if [ -n "$missing" ]; then
   # shellcheck disable=SC2086 # the package names are meant to split
   DEBIAN_FRONTEND=noninteractive $sudo_ apt-get -qq install -y --no-install-recommends $missing >/dev/null
 fi
-if ! "$venv/bin/python" -c "import playwright.sync_api" 2>/dev/null; then
-  "$venv/bin/pip" install --quiet "playwright==1.66.0"
+# Playwright drives chromium; grpcio and its tools are the gRPC client that is not ours (stubs generated from proto/).
+if ! "$venv/bin/python" -c "import playwright.sync_api, grpc_tools, grpc_health, grpc_reflection, grpc_status" \
+    2>/dev/null; then
+  "$venv/bin/pip" install --quiet "playwright==1.66.0" "grpcio==1.86.1" "grpcio-tools==1.86.0" \
+    "grpcio-health-checking==1.86.0" "grpcio-reflection==1.85.5" "grpcio-status==1.86.0"
 fi
+
+echo "== gRPC from grpcio, a client that is not ours (issue 13)"
+"$venv/bin/python" tests/grpc_check.py --ascore "$CARGO_TARGET_DIR/release/ascore"
 
 echo "== the Grafana dashboard against a real Prometheus (issue 14)"
 "$venv/bin/python" tests/prometheus_check.py --ascore "$CARGO_TARGET_DIR/release/ascore" \

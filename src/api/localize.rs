@@ -12,7 +12,7 @@ use super::{AppState, bearer, check_declared_length, drain};
 use crate::Error;
 use crate::geometry::{BrownConrady, Camera};
 use crate::localize::Localization;
-use crate::service::input;
+use crate::service::{Transport, input};
 
 /// Query-string options.
 #[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
@@ -212,7 +212,7 @@ pub async fn localize(
     let service = &state.service;
     let image_limit = service.config.max_image_bytes;
     // Refusals before the body is read (token, scene, options, overload) drain it first; see `drain`.
-    let target = service.prepare_localize(bearer(&headers), &scene, || {
+    let target = service.prepare_localize(Transport::Http, bearer(&headers), &scene, || {
         let Query(query) = query.map_err(|e| Error::InvalidRequest(e.body_text()))?;
         input::options(query.axes.as_deref(), query.directions.as_deref())
     });

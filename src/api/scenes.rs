@@ -1,8 +1,6 @@
 //! Scene management: `GET /v1/scenes`, `GET|PUT|DELETE /v1/scenes/{scene}`. Uploads are one ONNX file as the
 //! raw body; the registry checks, builds and warms the model before it is persisted and swapped in.
 
-use std::time::{SystemTime, UNIX_EPOCH};
-
 use axum::Json;
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
@@ -61,22 +59,6 @@ pub struct SceneList {
     pub scenes: Vec<SceneSummary>,
 }
 
-/// RFC 3339 UTC timestamp with seconds (civil-from-days, Howard Hinnant's algorithm).
-fn rfc3339(time: SystemTime) -> String {
-    let secs = time.duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0) as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let day = doy - (153 * mp + 2) / 5 + 1;
-    let month = if mp < 10 { mp + 3 } else { mp - 9 };
-    let year = yoe + era * 400 + i64::from(month <= 2);
-    format!("{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
-}
-
 fn summary(scene: &Scene) -> SceneSummary {
     let contract = &scene.model.contract;
     SceneSummary {
@@ -87,7 +69,7 @@ fn summary(scene: &Scene) -> SceneSummary {
         parameters: contract.parameters,
         size_bytes: scene.info.size_bytes,
         sha256: scene.info.sha256.clone(),
-        loaded_at: rfc3339(scene.info.loaded_at),
+        loaded_at: scene.info.loaded_at_rfc3339(),
         backend: scene.model.backend_name().to_owned(),
         embedded_encoder: contract.encoder.clone(),
     }
@@ -197,17 +179,4 @@ pub async fn remove(
 ) -> Result<StatusCode, Problem> {
     state.service.remove(bearer(&headers), &scene)?;
     Ok(StatusCode::NO_CONTENT)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use std::time::Duration;
-
-    #[test]
-    fn rfc3339_matches_known_instants() {
-        assert_eq!(rfc3339(UNIX_EPOCH), "1970-01-01T00:00:00Z");
-        assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_secs(951_782_400)), "2000-02-29T00:00:00Z");
-        assert_eq!(rfc3339(UNIX_EPOCH + Duration::from_secs(1_796_000_000)), "2026-11-30T00:53:20Z");
-    }
 }

@@ -11,12 +11,33 @@ use crate::geometry::Camera;
 use crate::localize::{Localization, LocalizeOptions, localize as run_pipeline};
 use crate::scene::{Scene, SceneId};
 
-/// A query that passed the checks made before its body is read: its scene and the answer's options.
+/// The transport a query came by: the `transport` label of its metrics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transport {
+    /// `POST /v1/scenes/{scene}/localize`.
+    Http,
+    /// `ascore.v1.Localizer`.
+    Grpc,
+}
+
+impl Transport {
+    /// The label value.
+    pub fn label(self) -> &'static str {
+        match self {
+            Transport::Http => "http",
+            Transport::Grpc => "grpc",
+        }
+    }
+}
+
+/// A query that passed the checks made before its body is read: its scene, the answer's options and the
+/// transport it came by.
 #[derive(Debug, Clone)]
 pub struct LocalizeTarget {
     id: SceneId,
     scene: Arc<Scene>,
     options: LocalizeOptions,
+    transport: Transport,
 }
 
 impl LocalizeTarget {
@@ -31,6 +52,7 @@ impl Service {
     /// then the answer's `options` (so that an unknown scene is `scene_not_found` whatever its options).
     pub fn prepare_localize(
         &self,
+        transport: Transport,
         token: Option<&str>,
         scene: &str,
         options: impl FnOnce() -> Result<LocalizeOptions, Error>,
@@ -38,13 +60,14 @@ impl Service {
         self.authorize(Scope::Query, token)?;
         let id = SceneId::parse(scene)?;
         let scene = self.registry.get(&id)?;
-        Ok(LocalizeTarget { id, scene, options: options()? })
+        Ok(LocalizeTarget { id, scene, options: options()?, transport })
     }
 
     /// Counts a query of `target`'s scene that ended in `error` (the `error` outcome, and the status page's
     /// count) and gives the error back.
     pub fn localize_failed(&self, target: &LocalizeTarget, error: Error) -> Error {
-        self.metrics.localize_total.with_label_values(&[target.id.as_str(), "error"]).inc();
+        let labels = [target.id.as_str(), "error", target.transport.label()];
+        self.metrics.localize_total.with_label_values(&labels).inc();
         self.recent.record_error(target.id.as_str());
         error
     }
@@ -77,7 +100,7 @@ impl Service {
         let job = {
             let target = target.clone();
             admission.run(move || {
-                let LocalizeTarget { id, scene, options } = target;
+                let LocalizeTarget { id, scene, options, .. } = target;
                 run_pipeline(id.as_str(), &scene.model, &image, &camera, &options, &config.pipeline)
             })
         };
@@ -88,7 +111,7 @@ impl Service {
             .and_then(|joined| joined)
             .and_then(|result| result)
             .map_err(|e| self.localize_failed(&target, e))?;
-        self.metrics.observe_localization(&answer);
+        self.metrics.observe_localization(&answer, target.transport.label());
         self.recent.record(&answer, SystemTime::now());
         Ok(answer)
     }

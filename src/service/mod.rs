@@ -26,7 +26,7 @@ use crate::scene::{SceneRegistry, SceneStore, bundled};
 use crate::status::RecentAnswers;
 
 pub use auth::Scope;
-pub use localize::LocalizeTarget;
+pub use localize::{LocalizeTarget, Transport};
 pub use scenes::UploadPlace;
 
 /// The state every transport shares. Cheap to clone (handles).
