@@ -1,6 +1,6 @@
-//! The HTTP transport, and the only code that knows axum: the router ([`app`]), shared state, authentication,
-//! body limits, the per-client bound and metrics middleware, and the connection loop with its bounded drain
-//! ([`serve`], `transport`).
+//! The HTTP transport, and the only code that knows axum: the router ([`app`]), the HTTP state around the
+//! [`Service`], the bearer token's extraction (its check is the service's), body limits, the per-client bound and
+//! metrics middleware, the status page, and the connection loop with its bounded drain ([`serve`], `transport`).
 //!
 //! Handlers stay thin: extract (headers, path, query, the body's wire format), call one [`Service`] method, map
 //! the result. Errors leave through [`problem::Problem`] as RFC 9457 problem+json.
