@@ -6,7 +6,7 @@
 # The last stage (`runtime`) builds the binary in the `build` stage, with the build step tests/run.sh (CI) runs.
 # To package a binary built outside Docker instead (cargo build --release --locked --bin ascore, on a glibc no
 # newer than bookworm's 2.36), build the `prebuilt` stage: it copies target/release/ascore from the context (strip
-# it first, `objcopy --strip-debug target/release/ascore`: the line tables make it 228 MB instead of 47 MB).
+# it first, `objcopy --strip-debug target/release/ascore`: the line tables make it 237 MB instead of 49 MB).
 #
 #   docker build --target prebuilt -t ascore .
 #

@@ -26,7 +26,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from loopback import ROOT, frame_jpeg, localize, start_server, stop
+from loopback import Checks, demo_scenes, frame_jpeg, localize, start_server, stop
 from PIL import Image
 from PIL.TiffImagePlugin import IFDRational
 from playwright.sync_api import Error as PlaywrightError
@@ -58,16 +58,6 @@ def jpeg_with_exif(number: int, tags: dict[int, object]) -> bytes:
     out = io.BytesIO()
     image.save(out, format="JPEG", quality=95, exif=exif.tobytes())
     return out.getvalue()
-
-
-class Checks:
-    def __init__(self) -> None:
-        self.failed: list[str] = []
-
-    def check(self, ok: bool, what: str) -> None:
-        print(f"{'ok' if ok else 'FAILED':>6}  {what}")
-        if not ok:
-            self.failed.append(what)
 
 
 def token_flow(browser, url: str, checks: Checks) -> None:
@@ -178,10 +168,7 @@ def main() -> int:
     processes = []
     checks = Checks()
     try:
-        scenes = work / "scenes"
-        scenes.mkdir()
-        for name in ("redkitchen", "redkitchen-sparse"):
-            shutil.copy(ROOT / f"models/{name}.onnx", scenes / f"{name}.onnx")
+        scenes = demo_scenes(work / "scenes")
         server, address = start_server(args.ascore, scenes, {"ASCORE_QUERY_TOKEN": QUERY_TOKEN})
         processes.append(server)
         statuses = [localize(address, "redkitchen", frame_jpeg(n), headers=AUTH) for n in DENSE_FRAMES]
@@ -200,11 +187,7 @@ def main() -> int:
     finally:
         stop(processes)
         shutil.rmtree(work, ignore_errors=True)
-    if checks.failed:
-        print(f"{len(checks.failed)} status page checks failed", file=sys.stderr)
-        return 1
-    print("the status page renders the server's state in Chromium")
-    return 0
+    return checks.verdict("status page", "the status page renders the server's state in Chromium")
 
 
 if __name__ == "__main__":

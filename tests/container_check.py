@@ -38,23 +38,12 @@ import time
 import tomllib
 from pathlib import Path
 
-from loopback import ROOT, fetch, frame_jpeg, multipart
+from loopback import ROOT, Checks, fetch, frame_jpeg, multipart
 
 ADMIN_TOKEN = "container-check-admin-token"
 IMAGE = "localhost/ascore:container-check"
 BASE_IMAGE = "docker.io/library/debian:bookworm-slim"
 SKIPPED = 3
-
-
-class Checks:
-    def __init__(self) -> None:
-        self.failed: list[str] = []
-
-    def check(self, ok: bool, what: str) -> bool:
-        print(f"{'ok' if ok else 'FAILED':>6}  {what}", flush=True)
-        if not ok:
-            self.failed.append(what)
-        return ok
 
 
 # ---- 1. drift

@@ -24,7 +24,7 @@ from pathlib import Path
 from google.rpc import error_details_pb2, status_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
-from loopback import ROOT, fetch, frame_jpeg, free_port, multipart, start_server, stop
+from loopback import ROOT, Checks, demo_scenes, fetch, frame_jpeg, free_port, multipart, start_server, stop
 
 import grpc
 
@@ -50,16 +50,6 @@ def generated_stubs(work: Path):
     )
     sys.path.insert(0, str(out))
     return importlib.import_module("ascore.v1.ascore_pb2"), importlib.import_module("ascore.v1.ascore_pb2_grpc")
-
-
-class Checks:
-    def __init__(self) -> None:
-        self.failed: list[str] = []
-
-    def check(self, ok: bool, what: str) -> None:
-        print(f"{'ok' if ok else 'FAILED':>6}  {what}")
-        if not ok:
-            self.failed.append(what)
 
 
 def http_answer(address: str, number: int) -> dict:
@@ -147,10 +137,7 @@ def main() -> int:
     checks = Checks()
     processes = []
     try:
-        scenes = work / "scenes"
-        scenes.mkdir()
-        for name in ("redkitchen", "redkitchen-sparse"):
-            shutil.copy(ROOT / f"models/{name}.onnx", scenes / f"{name}.onnx")
+        scenes = demo_scenes(work / "scenes")
         grpc_address = f"127.0.0.1:{free_port()}"
         server, address = start_server(args.ascore, scenes, {"ASCORE_GRPC_LISTEN": grpc_address})
         processes.append(server)
@@ -158,11 +145,7 @@ def main() -> int:
     finally:
         stop(processes)
         shutil.rmtree(work, ignore_errors=True)
-    if checks.failed:
-        print(f"{len(checks.failed)} gRPC checks failed", file=sys.stderr)
-        return 1
-    print("a grpcio client gets HTTP's answers over gRPC")
-    return 0
+    return checks.verdict("gRPC", "a grpcio client gets HTTP's answers over gRPC")
 
 
 if __name__ == "__main__":

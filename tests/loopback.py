@@ -1,10 +1,12 @@
-"""A real `ascore serve` on loopback for the test command's Python checks (prometheus_check.py, browser_check.py):
-start it, send it requests with the standard library only."""
+"""A real `ascore serve` on loopback for the test command's Python checks (prometheus_check.py, browser_check.py,
+grpc_check.py, container_check.py): start it, send it requests with the standard library only, report checks."""
 
 from __future__ import annotations
 
+import shutil
 import socket
 import subprocess
+import sys
 import threading
 import time
 import urllib.error
@@ -96,3 +98,32 @@ def localize(server: str, scene: str, image: bytes, fx: str = "525", headers: di
 def frame_jpeg(number: int) -> bytes:
     """A shared RedKitchen colour frame."""
     return (FRAMES / f"frame-{number:06d}.color.jpg").read_bytes()
+
+
+def demo_scenes(folder: Path) -> Path:
+    """`folder` holding both bundled demo scenes (a scenes folder for `start_server`)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("redkitchen", "redkitchen-sparse"):
+        shutil.copy(ROOT / f"models/{name}.onnx", folder / f"{name}.onnx")
+    return folder
+
+
+class Checks:
+    """Named checks, each printed as it is made; `verdict` is the script's exit status."""
+
+    def __init__(self) -> None:
+        self.failed: list[str] = []
+
+    def check(self, ok: bool, what: str) -> bool:
+        print(f"{'ok' if ok else 'FAILED':>6}  {what}", flush=True)
+        if not ok:
+            self.failed.append(what)
+        return ok
+
+    def verdict(self, subject: str, success: str) -> int:
+        """1 with a count of the failed `subject` checks on stderr, else 0 with `success`."""
+        if self.failed:
+            print(f"{len(self.failed)} {subject} checks failed", file=sys.stderr)
+            return 1
+        print(success)
+        return 0
