@@ -29,7 +29,8 @@ def start_server(binary: Path, scenes: Path, env: dict[str, str]) -> tuple[subpr
     )
     deadline = time.monotonic() + 120
     for line in server.stderr:
-        if "address=" in line:
+        # The HTTP listener's line; with ASCORE_GRPC_LISTEN the gRPC one ("serving gRPC") may come first.
+        if "address=" in line and "serving gRPC" not in line:
             rest = line.split("address=")[1]
             address = "".join(c for c in rest.split()[0] if c.isdigit() or c in ".:")
             # Keep reading its log, so that a full pipe never blocks the server.

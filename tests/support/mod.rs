@@ -97,7 +97,10 @@ impl ServerProcess {
             while stderr.read(&mut byte).map(|n| n == 1).unwrap_or(false) {
                 line.push(byte[0] as char);
                 if line.ends_with('\n') {
-                    if let Some(rest) = line.split("address=").nth(1) {
+                    // The HTTP listener's line; with ASCORE_GRPC_LISTEN the gRPC one ("serving gRPC") may come first.
+                    if let Some(rest) =
+                        line.split("address=").nth(1).filter(|_| !line.contains("serving gRPC"))
+                    {
                         let address: String = rest.chars().take_while(|c| !c.is_whitespace()).collect();
                         let _ = sender.send(address);
                     }
