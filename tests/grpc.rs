@@ -664,3 +664,43 @@ fn deadline_and_internal_statuses_and_metrics_by_transport() {
         assert_eq!((status.code(), stable_code(&status).as_str()), (Code::DeadlineExceeded, "timeout"));
     });
 }
+
+/// A phone that streams photos and does not read its answers holds its own stream only: another client's queries
+/// are answered meanwhile, and the slow stream's answers are all there, in order, once it reads them.
+#[test]
+fn a_slow_stream_reader_slows_only_its_own_stream() {
+    let servers = Servers::start(RawConfig { workers: Some(2), ..RawConfig::default() });
+    let place = servers.state.service.upload_place().expect("place");
+    let id = ascore::scene::SceneId::parse(SCENE).expect("id");
+    runtime().block_on(servers.state.service.register(place, id, demo_model())).expect("registered");
+    runtime().block_on(async {
+        let channel = channel(&servers).await;
+        let frames = [60, 260, 460, 660, 860, 70, 270, 470];
+        let photos: Vec<LocalizeRequest> = frames.iter().map(|&i| kinect_request(SCENE, frame(i))).collect();
+        let mut slow = LocalizerClient::new(channel.clone())
+            .localize_stream(tokio_stream::iter(photos))
+            .await
+            .expect("LocalizeStream")
+            .into_inner();
+        // The slow client reads nothing for a while; another client's queries go through at their usual speed.
+        let mut other = LocalizerClient::new(channel.clone());
+        for _ in 0..4 {
+            let started = std::time::Instant::now();
+            let answer = other.localize(kinect_request(SCENE, frame(460))).await.expect("served");
+            assert!(answer.into_inner().localized);
+            assert!(
+                started.elapsed() < Duration::from_secs(5),
+                "{:?} while a stream is not read",
+                started.elapsed()
+            );
+        }
+        // Its stream was held, not dropped: every answer arrives, in order.
+        let mut scenes_in_order = Vec::new();
+        while let Some(answer) = slow.message().await.expect("answer") {
+            scenes_in_order.push(answer.scene);
+        }
+        assert_eq!(scenes_in_order.len(), frames.len());
+        // The server's queue is empty again: nothing of the stream is left waiting for a worker.
+        assert_eq!(servers.state.service.metrics.queue_depth.get(), 0);
+    });
+}

@@ -64,9 +64,11 @@ impl localizer_server::Localizer for Localizer {
 
     type LocalizeStreamStream = AnswerStream;
 
-    /// Photos are answered one at a time, in order; the next one is read only once the last answer has been
-    /// taken by the client (a channel of one), so a slow client slows its own stream and holds at most one
-    /// worker. A photo that gets an error ends the stream with that error's status.
+    /// Photos are answered one at a time, in order, so a stream holds at most one worker. The next photo is read
+    /// once the last answer has been handed to the transport (a channel of one): answers a client does not read
+    /// wait in HTTP/2's flow-control window (64 KiB by default, some tens of answers), and beyond it the stream
+    /// stops reading photos, so a slow client slows its own stream and nothing else. A photo that gets an error
+    /// ends the stream with that error's status.
     async fn localize_stream(
         &self,
         request: Request<Streaming<proto::LocalizeRequest>>,
