@@ -122,9 +122,8 @@ fn percentiles(values: &mut [f64]) -> Option<LatencyPercentiles> {
         return None;
     }
     values.sort_by(f64::total_cmp);
-    let rank =
-        |p: f64| values[((p / 100.0 * values.len() as f64).ceil() as usize).clamp(1, values.len()) - 1];
-    Some(LatencyPercentiles { p50: rank(50.0), p95: rank(95.0), p99: rank(99.0) })
+    let rank = |q: f64| crate::eval::nearest_rank(values, q);
+    Some(LatencyPercentiles { p50: rank(0.50), p95: rank(0.95), p99: rank(0.99) })
 }
 
 /// The view from above that positions are given in.
@@ -226,11 +225,10 @@ fn plan_of(contract: &Contract) -> (PlanView, &'static str) {
         };
         (plan, "world_xz")
     };
-    let Some(cameras) = &contract.mapping_cameras else { return world_xz() };
-    match (PlanView::fit(&cameras.positions, cameras.up), cameras.up) {
-        (Some(plan), Some(_)) => (plan, "mapping_cameras"),
-        (Some(plan), None) => (plan, "principal_axes"),
-        (None, _) => world_xz(),
+    match contract.mapping_cameras.as_ref().map(|cameras| (cameras.plan, cameras.up)) {
+        Some((Some(plan), Some(_))) => (plan, "mapping_cameras"),
+        Some((Some(plan), None)) => (plan, "principal_axes"),
+        _ => world_xz(),
     }
 }
 

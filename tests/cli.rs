@@ -19,19 +19,16 @@ fn path(p: &std::path::Path) -> &str {
     p.to_str().expect("UTF-8 path")
 }
 
-#[test]
-fn localize_prints_the_http_answer() {
+/// `ascore localize` of held-out frame 460 with the demo scene and `intrinsics`.
+fn localize_frame_460(intrinsics: &str) -> std::process::Output {
     let model = manifest_dir().join("models/redkitchen.onnx");
     let image = frames_dir().join("frame-000460.color.jpg");
-    let output = ascore(&[
-        "localize",
-        "--scene",
-        path(&model),
-        "--image",
-        path(&image),
-        "--intrinsics",
-        "525,525,320,240",
-    ]);
+    ascore(&["localize", "--scene", path(&model), "--image", path(&image), "--intrinsics", intrinsics])
+}
+
+#[test]
+fn localize_prints_the_http_answer() {
+    let output = localize_frame_460("525,525,320,240");
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let answer: serde_json::Value = serde_json::from_slice(&output.stdout).expect("JSON answer");
     for key in [
@@ -125,18 +122,8 @@ fn eval_writes_csv_and_json_and_counts_an_unreadable_frame() {
 /// now validate through `service::input::camera`.
 #[test]
 fn localize_refuses_the_intrinsics_http_refuses() {
-    let model = manifest_dir().join("models/redkitchen.onnx");
-    let image = frames_dir().join("frame-000460.color.jpg");
     for intrinsics in ["525,525,-1,240", "525,525,320,0", "525,525,nan,240"] {
-        let output = ascore(&[
-            "localize",
-            "--scene",
-            path(&model),
-            "--image",
-            path(&image),
-            "--intrinsics",
-            intrinsics,
-        ]);
+        let output = localize_frame_460(intrinsics);
         assert!(!output.status.success(), "{intrinsics}");
         let stderr = String::from_utf8_lossy(&output.stderr);
         assert!(stderr.contains("error[invalid_intrinsics]"), "{intrinsics}: {stderr}");

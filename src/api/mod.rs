@@ -58,12 +58,9 @@ impl AppState {
     }
 }
 
-/// The token of an `Authorization: Bearer <token>` header. The scheme is case-insensitive (RFC 9110 section
-/// 11.1), the token is not.
+/// The token of an `Authorization: Bearer <token>` header.
 pub(crate) fn bearer(headers: &HeaderMap) -> Option<&str> {
-    let value = headers.get(axum::http::header::AUTHORIZATION)?.to_str().ok()?;
-    let (scheme, token) = value.split_once(' ')?;
-    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start_matches(' '))
+    crate::service::bearer_token(headers.get(axum::http::header::AUTHORIZATION)?.to_str().ok()?)
 }
 
 /// Refuses a body whose declared `Content-Length` is over `limit_bytes` before any of it is read, so that a

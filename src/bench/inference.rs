@@ -14,6 +14,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::Error;
+use crate::eval::nearest_rank;
 use crate::model::{BackendKind, BackendOptions, SceneModel, TractBackend, dense_graph, read_onnx};
 
 /// What to run.
@@ -66,12 +67,6 @@ pub struct InferenceBenchReport {
     /// tract's time per operator kind, when asked.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub profile: Option<crate::model::Profile>,
-}
-
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    // Nearest rank: the smallest value with at least q of the samples at or below it.
-    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
-    sorted[rank - 1]
 }
 
 /// User + system CPU time of this process in ms (`/proc/self/stat` fields 14 and 15, at the kernel's usual
@@ -190,8 +185,8 @@ pub fn run(config: &InferenceBenchConfig) -> Result<InferenceBenchReport, Error>
         threads: config.backend.threads,
         concurrency: config.concurrency,
         runs: sorted.len(),
-        median_ms: percentile(&sorted, 0.5),
-        p95_ms: percentile(&sorted, 0.95),
+        median_ms: nearest_rank(&sorted, 0.5),
+        p95_ms: nearest_rank(&sorted, 0.95),
         mean_ms: sorted.iter().sum::<f64>() / sorted.len() as f64,
         throughput_per_s: if window_s > 0.0 { sorted.len() as f64 / window_s } else { 0.0 },
         cpu_ms_per_run,
@@ -208,9 +203,9 @@ mod tests {
     #[allow(clippy::float_cmp)] // nearest rank returns one of the samples, so equality is exact
     fn nearest_rank_percentiles() {
         let sorted: Vec<f64> = (1..=20).map(f64::from).collect();
-        assert_eq!(percentile(&sorted, 0.5), 10.0);
-        assert_eq!(percentile(&sorted, 0.95), 19.0);
-        assert_eq!(percentile(&[3.0], 0.95), 3.0);
+        assert_eq!(nearest_rank(&sorted, 0.5), 10.0);
+        assert_eq!(nearest_rank(&sorted, 0.95), 19.0);
+        assert_eq!(nearest_rank(&[3.0], 0.95), 3.0);
     }
 
     #[test]

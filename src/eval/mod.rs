@@ -158,6 +158,13 @@ pub struct Summary {
     pub definitions: String,
 }
 
+/// The nearest-rank `q` quantile (0 < q <= 1) of `sorted` (ascending, not empty): the smallest value with at least
+/// a share q of the samples at or below it.
+pub fn nearest_rank(sorted: &[f64], q: f64) -> f64 {
+    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+    sorted[rank - 1]
+}
+
 fn upper_median(mut values: Vec<f64>) -> Option<f64> {
     if values.is_empty() {
         return None;

@@ -39,11 +39,9 @@ pub fn scene_health_name(id: &str) -> String {
 /// How often the health entries follow the registered scenes and the drain.
 const HEALTH_REFRESH: Duration = Duration::from_millis(250);
 
-/// The token of an `authorization: Bearer <token>` metadata entry (scheme case-insensitive, as HTTP's).
+/// The token of an `authorization: Bearer <token>` metadata entry.
 fn bearer(metadata: &MetadataMap) -> Option<&str> {
-    let value = metadata.get("authorization")?.to_str().ok()?;
-    let (scheme, token) = value.split_once(' ')?;
-    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start_matches(' '))
+    crate::service::bearer_token(metadata.get("authorization")?.to_str().ok()?)
 }
 
 /// Keeps the health entries in step with the registry: SERVING for the overall service and each scene, the

@@ -7,6 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::Error;
+use crate::geometry::PlanView;
 
 /// ONNX metadata key holding the contract.
 pub const CONTRACT_KEY: &str = "ascore.contract";
@@ -134,6 +135,10 @@ pub struct MappingCameras {
     pub up: Option<[f64; 3]>,
     /// Camera centres, world frame, metres.
     pub positions: Vec<[f64; 3]>,
+    /// The view from above of these positions, fitted once when the contract is read; `None` when they span no
+    /// plane.
+    #[serde(skip)]
+    pub plan: Option<PlanView>,
 }
 
 /// The fields of the contract the server uses, validated; `raw` keeps the whole JSON.
@@ -303,9 +308,14 @@ impl Contract {
                 Error::InvalidContract(format!("architecture.encoder needs a name and a licence: {e}"))
             })?),
         };
-        if let Some(cameras) = &c.mapping_cameras {
-            check_mapping_cameras(cameras)?;
-        }
+        let mapping_cameras = match c.mapping_cameras {
+            None => None,
+            Some(mut cameras) => {
+                check_mapping_cameras(&cameras)?;
+                cameras.plan = PlanView::fit(&cameras.positions, cameras.up);
+                Some(cameras)
+            }
+        };
         Ok(Self {
             mode: c.mode,
             input: c.input,
@@ -314,7 +324,7 @@ impl Contract {
             sparse,
             parameters,
             encoder,
-            mapping_cameras: c.mapping_cameras,
+            mapping_cameras,
             raw,
         })
     }

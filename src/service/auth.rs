@@ -17,6 +17,13 @@ pub enum Scope {
     Metrics,
 }
 
+/// The token of an `Authorization` value `Bearer <token>` (HTTP's header, gRPC's metadata entry): the scheme is
+/// case-insensitive (RFC 9110 section 11.1), the token is not.
+pub fn bearer_token(authorization: &str) -> Option<&str> {
+    let (scheme, token) = authorization.split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start_matches(' '))
+}
+
 /// Constant-time comparison, so that response timing does not reveal how much of a token matched.
 fn tokens_equal(a: &str, b: &str) -> bool {
     a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0

@@ -25,7 +25,7 @@ use crate::metrics::Metrics;
 use crate::scene::{SceneRegistry, SceneStore, bundled};
 use crate::status::RecentAnswers;
 
-pub use auth::Scope;
+pub use auth::{Scope, bearer_token};
 pub use localize::{LocalizeTarget, Transport};
 pub use scenes::UploadPlace;
 
