@@ -16,9 +16,10 @@ from ascore_train.export import image_tensor
 from ascore_train.frozen.features import BudgetError, build_feature_bank
 from ascore_train.frozen.mapping import RegressionSettings, holdout_split, map_regression_scene
 from ascore_train.frozen.net import CellHead, FrozenEncoderNet, get_head_preset
-from ascore_train.frozen.train import HeadTrainConfig, budget_lr, train_head
+from ascore_train.frozen.train import HeadTrainConfig, train_head
 from ascore_train.lookup.encoder import AlikeCells, EncoderError, load_alike
 from ascore_train.targets import prepare_frame
+from ascore_train.train import budget_lr
 
 from .conftest import shared_root
 

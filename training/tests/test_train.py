@@ -217,3 +217,49 @@ def test_cpu_autocast_is_bf16_only_where_the_cpu_runs_bf16_natively():
     dtype, needs_scaler = _autocast(torch.device("cpu"), "auto")
     assert dtype is (torch.bfloat16 if native else None) and not needs_scaler
     assert _autocast(torch.device("cpu"), "fp32") == (None, False)
+
+
+def test_unwarped_tail_is_a_phase_of_the_run(cache, tmp_path, monkeypatch):
+    """Issue 21: the fine-tune that removed the demo's scale bias (unwarped frames, a fresh optimiser, lr 3e-5) as the
+    last phase of one run: its learning rates, which samples are warped, and a resume inside the tail."""
+    import ascore_train.train as train_module
+    from ascore_train.train import lr_for, scaled_lr_at
+
+    schedule = lr_for(TrainConfig(cache="", out_dir="", iterations=12, unwarped_tail=4, lr=1e-4, tail_lr=3e-5))
+    assert [schedule(i) for i in (0, 7)] == [1e-4, scaled_lr_at(7, 8, 1e-4)]
+    assert [schedule(i) for i in (8, 11)] == [3e-5, scaled_lr_at(3, 4, 3e-5)]
+    assert lr_for(TrainConfig(cache="", out_dir="", iterations=12))(11) == scaled_lr_at(11, 12, 1e-4)
+
+    warps = []
+    real_augment = train_module.augment_sample
+    monkeypatch.setattr(train_module, "augment_sample", lambda *a, **k: warps.append(1) or real_augment(*a, **k))
+    common = dict(cache=str(cache), preset="cpu-small", batch_size=2, workers=0, progress=False, precision="fp32")
+    common.update(bias_check=False, augment_probability=1.0, unwarped_tail=3, iterations=5, checkpoint_every=0)
+    whole = train(TrainConfig(out_dir=str(tmp_path / "whole"), **common))
+    assert len(warps) == 2 * 2  # batch 2, warped in iterations 0 and 1 only
+    train(TrainConfig(out_dir=str(tmp_path / "parts"), stop_at=3, **common))
+    train(TrainConfig(out_dir=str(tmp_path / "parts"), resume=True, **common))
+    a = load_checkpoint(whole["checkpoint"])["model"]
+    b = load_checkpoint(tmp_path / "parts" / "checkpoint.pt")["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    recorded = config_summary(load_checkpoint(whole["checkpoint"])["config"])
+    assert recorded["unwarped_tail"] == 3 and recorded["tail_lr"] == 3e-5
+    assert "unwarped_tail" not in config_summary({"augment": True, "unwarped_tail": 0})
+    with pytest.raises(Exception, match="unwarped tail"):
+        train(TrainConfig(out_dir=str(tmp_path / "bad"), **{**common, "unwarped_tail": 5}))
+
+
+def test_a_wall_clock_budget_ends_the_run_and_is_recorded(cache, tmp_path):
+    """--minutes (issue 12's GPU script trains for a fixed wall-clock budget): the loop stops once the budget is
+    spent, its schedule runs over the budget, and what counts iterations is refused beside it."""
+    common = dict(cache=str(cache), preset="cpu-small", batch_size=2, workers=0, progress=False, precision="fp32")
+    common.update(bias_check=False, checkpoint_every=0, threads=1)
+    summary = train(TrainConfig(out_dir=str(tmp_path / "budget"), minutes=0.05, **common))
+    assert 3 <= summary["iterations"] and 3.0 <= summary["seconds"] < 3.0 + 10 * summary["seconds_per_iteration"]
+    payload = load_checkpoint(summary["checkpoint"])
+    assert payload["iteration"] == summary["iterations"] and config_summary(payload["config"])["minutes"] == 0.05
+    log = [json.loads(line) for line in (tmp_path / "budget" / "train_log.jsonl").read_text().splitlines()]
+    assert log[0]["lr"] == 1e-4 and log[-1]["lr"] < 1e-4  # the schedule's halvings, over the budget
+    for bad in (dict(minutes=0.0), dict(minutes=1.0, stop_at=3), dict(minutes=1.0, unwarped_tail=2)):
+        with pytest.raises(Exception, match="--minutes"):
+            train(TrainConfig(out_dir=str(tmp_path / "bad"), **{**common, **bad}))

@@ -69,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
         "sparse: sparse (the paper's) | cpu-small-sparse (ours, default)",
     )
     train.add_argument("--iterations", type=int, default=1000)
+    train.add_argument(
+        "--minutes",
+        type=float,
+        help="dense: train for this wall-clock budget instead of --iterations (the schedule runs over the fraction "
+        "of the budget spent)",
+    )
     train.add_argument("--batch-size", type=int, default=4)
     train.add_argument("--lr", type=float, default=1e-4)
     train.add_argument("--schedule", default="scaled", choices=["scaled", "paper"])
@@ -95,6 +101,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="dense: share of training samples that are warped, the rest are seen as queries are (default 0.5; "
         "1.0 = the reference recipe, which biases the coordinate maps, issue 21)",
     )
+    train.add_argument(
+        "--unwarped-tail",
+        type=int,
+        default=0,
+        help="dense: the last N of --iterations see every sample unwarped, with a fresh optimiser and the learning "
+        "rate restarted at --tail-lr (issue 21; default 0: none)",
+    )
+    train.add_argument("--tail-lr", type=float, default=3e-5, help="dense: learning rate of the tail (default 3e-5)")
     train.add_argument("--init-from", help="dense: start from this checkpoint's weights with a fresh optimiser")
     train.add_argument(
         "--no-bias-check", action="store_true", help="dense: skip the scale/bias check on the training frames"
@@ -525,6 +539,9 @@ def _train(args) -> int:
                 "reprojection_from": args.reprojection_from,
                 "init_from": args.init_from,
                 "augment_probability": args.augment_probability,
+                "unwarped_tail": args.unwarped_tail,
+                "minutes": args.minutes,
+                "tail_lr": args.tail_lr,
                 "bias_check": not args.no_bias_check,
             }
         ),

@@ -23,6 +23,7 @@ the end of every run the model is checked on its unaugmented training frames (`b
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import platform
@@ -60,6 +61,30 @@ def lr_at(
 def scaled_lr_at(iteration: int, total_iterations: int, lr0: float = 1e-4) -> float:
     """The same schedule stretched to any N (span 2/3 N, step 1/6 N); equal to `lr_at` at N = 300k."""
     return lr_at(iteration, total_iterations, lr0, decay_span=total_iterations * 2 / 3, decay_step=total_iterations / 6)
+
+
+def lr_for(config: TrainConfig):
+    """iteration -> learning rate of a run: `config.schedule` over its first iterations - unwarped_tail, then the
+    scaled schedule from `tail_lr` over the tail."""
+    schedule = scaled_lr_at if config.schedule == "scaled" else lr_at
+    main = config.iterations - config.unwarped_tail
+
+    def at(iteration: int) -> float:
+        if iteration < main:
+            return schedule(iteration, main, config.lr)
+        return scaled_lr_at(iteration - main, config.unwarped_tail, config.tail_lr)
+
+    return at
+
+
+# The scaled schedule evaluated on this many steps across a wall-clock budget (its shape does not depend on the count).
+SCHEDULE_STEPS = 6000
+
+
+def budget_lr(spent: float, budget: float, lr0: float) -> float:
+    """The scaled schedule at `spent` of `budget` (seconds of seconds, or steps of steps)."""
+    fraction = min(max(spent / budget, 0.0), 1.0) if budget > 0 else 1.0
+    return scaled_lr_at(int(fraction * SCHEDULE_STEPS), SCHEDULE_STEPS, lr0)
 
 
 def coordinate_loss(
@@ -218,6 +243,15 @@ class TrainConfig:
     threads: int | None = None
     progress: bool = True
     reprojection_from: int | None = None  # iteration from which the loss is reprojection_loss (None: 3D loss only)
+    # The run's last `unwarped_tail` iterations see every sample unwarped, with Adam's moments reset and the learning
+    # rate restarted at `tail_lr` (the scaled schedule over the tail): the fine-tune that removed the demo's scale
+    # bias (issue 21), as one phase of a run from scratch. 0: no tail. See `lr_for`.
+    unwarped_tail: int = 0
+    tail_lr: float = 3e-5
+    # A wall-clock budget for the optimisation loop instead of `iterations` (the GPU script's fixed budget): the
+    # learning rate follows the scaled schedule over the fraction of the budget spent (`budget_lr`), as the frozen
+    # head's does. Not with resume, stop_at or an unwarped tail, which count iterations.
+    minutes: float | None = None
     init_from: str | None = None  # a checkpoint whose weights (and scene centre) start a fresh run
     bias_check: bool = True  # check the final model on its training frames (bias.bias_check)
     extra: dict = field(default_factory=dict)
@@ -281,16 +315,22 @@ def model_from_checkpoint(payload: dict) -> AScoreNet:
 
 # The settings of a run that its summaries (the contract's `training`, a fine-tune's `init_from`) record.
 SUMMARY_CONFIG_KEYS = ("batch_size", "lr", "schedule", "seed", "augment", "augment_probability", "precision")
+# Recorded only when set (tail_lr with a tail), so that the contracts of runs without them are unchanged.
+OPTIONAL_SUMMARY_KEYS = ("reprojection_from", "unwarped_tail", "minutes")
 
 
 def config_summary(config: dict) -> dict:
     """The recorded settings of a run from its checkpoint's config. A checkpoint without `augment_probability`
-    predates the option, when augmentation warped every sample (1.0); `reprojection_from` is recorded when set."""
+    predates the option, when augmentation warped every sample (1.0); the optional keys are recorded when set (a tail
+    only with its learning rate)."""
     summary = {k: config.get(k) for k in SUMMARY_CONFIG_KEYS}
     if "augment_probability" not in config:
         summary["augment_probability"] = 1.0 if config.get("augment") else 0.0
-    if config.get("reprojection_from") is not None:
-        summary["reprojection_from"] = config["reprojection_from"]
+    summary.update({k: config[k] for k in OPTIONAL_SUMMARY_KEYS if config.get(k) is not None})
+    if summary.get("unwarped_tail") == 0:
+        del summary["unwarped_tail"]
+    if config.get("unwarped_tail"):
+        summary["tail_lr"] = config["tail_lr"]
     return summary
 
 
@@ -364,24 +404,26 @@ def optimiser_step(loss: torch.Tensor, optimizer: torch.optim.Optimizer, scaler)
 def optimisation_loop(
     config: TrainConfig, loader, forward, model, optimizer, scaler, precision, start: int, payload, make_payload, desc
 ) -> dict:
-    """The loop both modes share. Per batch: the learning rate from `config.schedule`,
+    """The loop both modes share. Per batch: the learning rate from `lr_for(config)`,
     `forward(batch, precision_context)` -> (loss, per-target errors in metres), the optimiser step (through
     `scaler` when there is one), a line in train_log.jsonl and a checkpoint (`make_payload(next_iteration,
     last_loss)`) every `config.checkpoint_every` iterations and at the end. `precision` is (device, autocast dtype
     or None). Returns the run's summary."""
     device, autocast_dtype = precision
-    schedule = scaled_lr_at if config.schedule == "scaled" else lr_at
+    lr_of = lr_for(config)
+    budget_s = config.minutes * 60.0 if getattr(config, "minutes", None) else None
     out_dir = Path(config.out_dir)
     ckpt_file = checkpoint_path(out_dir)
     log_file = (out_dir / "train_log.jsonl").open("a" if payload is not None else "w")  # a fresh run starts anew
     losses: list[float] = []
     started = time.time()
-    bar = tqdm(total=config.iterations, initial=start, disable=not config.progress, unit="it", desc=desc)
+    total = None if budget_s else config.iterations
+    bar = tqdm(total=total, initial=start, disable=not config.progress, unit="it", desc=desc)
     iteration = start
     last_loss = payload.get("last_loss_m") if payload else None
     try:
         for batch in loader:
-            lr = schedule(iteration, config.iterations, config.lr)
+            lr = budget_lr(time.time() - started, budget_s, config.lr) if budget_s else lr_of(iteration)
             for group in optimizer.param_groups:
                 group["lr"] = lr
             precision_context = (
@@ -400,6 +442,8 @@ def optimisation_loop(
             if config.checkpoint_every and iteration % config.checkpoint_every == 0:
                 save_checkpoint(ckpt_file, make_payload(iteration, last_loss))
                 log_file.flush()
+            if budget_s and time.time() - started >= budget_s:
+                break
     finally:
         bar.close()
         log_file.close()
@@ -455,18 +499,36 @@ def train(config: TrainConfig) -> dict:
     optimizer, scaler = prepare_optimisation(model, device, config.lr, needs_scaler, payload)
 
     end = min(config.iterations, config.stop_at) if config.stop_at is not None else config.iterations
+    if config.minutes is not None:
+        if not config.minutes > 0 or config.resume or config.stop_at is not None or config.unwarped_tail:
+            raise CheckpointError(
+                "--minutes must be positive and cannot be combined with --resume, --stop-at or "
+                "--unwarped-tail, which count iterations"
+            )
+        end = start + 10**12  # batches are drawn lazily; the loop stops when the budget is spent
     if config.schedule not in ("scaled", "paper"):
         raise CheckpointError(f"unknown schedule {config.schedule!r}; use scaled or paper")
     if not 0.0 <= config.augment_probability <= 1.0:
         raise CheckpointError(f"augment probability {config.augment_probability} is not in [0, 1]")
+    if config.minutes is None and not 0 <= config.unwarped_tail < config.iterations:
+        raise CheckpointError(f"unwarped tail {config.unwarped_tail} is not in [0, iterations {config.iterations})")
     augment = AugmentConfig(probability=config.augment_probability) if config.augment else None
-    dataset = TrainingSamples(samples, augment)
-    loader = DataLoader(
-        dataset,
-        batch_sampler=BatchKeys(len(samples), config.batch_size, config.seed, start, end),
-        num_workers=config.workers,
-        pin_memory=device.type == "cuda",
-        persistent_workers=False,
+    tail_start = end if config.minutes is not None else config.iterations - config.unwarped_tail
+
+    def loader_over(dataset: TrainingSamples, first: int, last: int) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_sampler=BatchKeys(len(samples), config.batch_size, config.seed, first, last),
+            num_workers=config.workers,
+            pin_memory=device.type == "cuda",
+            persistent_workers=False,
+        )
+
+    # Two phases, each its own batches of [first, last): the batch keys depend on the iteration only, so a run
+    # resumed in either phase sees what an uninterrupted one would.
+    loader = itertools.chain(
+        loader_over(TrainingSamples(samples, augment), start, min(end, tail_start)),
+        loader_over(TrainingSamples(samples, None), max(start, tail_start), end),
     )
 
     def make_payload(next_iteration: int, last_loss: float | None) -> dict:
@@ -498,6 +560,9 @@ def train(config: TrainConfig) -> dict:
         with precision_context:
             pred_b3hw = model(images_b1hw)
         iteration, iteration_box[0] = iteration_box[0], iteration_box[0] + 1
+        if config.unwarped_tail and iteration == tail_start:
+            # A new phase at a restarted learning rate: Adam's moments start afresh, as in the fine-tune it replaces.
+            optimizer.state.clear()
         if config.reprojection_from is not None and iteration >= config.reprojection_from:
             if iteration == config.reprojection_from:
                 # The loss changes units (m -> px): Adam's moments start afresh, as DSAC*'s second stage does.

@@ -21,14 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..train import _autocast, _device, coordinate_loss, optimiser_step, scaled_lr_at
+from ..train import _autocast, _device, budget_lr, coordinate_loss, optimiser_step
 from .features import BudgetError, FeatureBank
 from .net import CellHead
 
 # The loop's speed is measured over this many steps after the first before the one-pass check (`train_head`).
 PROBE_ITERATIONS = 3
-# The scaled schedule evaluated on this many steps across the budget (its shape does not depend on the count).
-SCHEDULE_STEPS = 6000
 
 
 @dataclass
@@ -50,12 +48,6 @@ class HeadTrainResult:
     last_loss_m: float | None
     median_cell_error_cm: float | None  # of the last 50 batches' valid cells
     device: str
-
-
-def budget_lr(spent: float, budget: float, lr0: float) -> float:
-    """The scaled schedule at `spent` of `budget` (seconds of seconds, or steps of steps)."""
-    fraction = min(max(spent / budget, 0.0), 1.0) if budget > 0 else 1.0
-    return scaled_lr_at(int(fraction * SCHEDULE_STEPS), SCHEDULE_STEPS, lr0)
 
 
 def _one_pass_refusal(bank: FeatureBank, shown: int, how: str) -> BudgetError:
