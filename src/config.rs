@@ -13,6 +13,7 @@ use crate::decode::DecodeLimits;
 use crate::geometry::AbsolutePoseOptions;
 use crate::localize::{ConfidenceModel, PipelineConfig};
 use crate::model::{BackendKind, BackendOptions, Device};
+use crate::scene::LoadBudget;
 
 /// Logistic confidence fitted by `benches/fit_confidence.py` on `ascore eval` (with `min_confidence` 0, so that
 /// every pose RANSAC finds is scored) of the bundled demo scene over every other of its 200 held-out RedKitchen
@@ -96,6 +97,11 @@ pub struct RawConfig {
     /// Last answers kept in memory per scene for the status page (default 100, at most 10 000; 0: none, so no
     /// camera position is held).
     pub recent_answers: Option<usize>,
+    /// Scenes loaded in memory at once (default: no bound; 0: no bound); beyond, the least recently queried are
+    /// evicted and reload on their next query.
+    pub max_loaded_scenes: Option<usize>,
+    /// Sum of the loaded scenes' file sizes in bytes (default: no bound; 0: no bound); as `max_loaded_scenes`.
+    pub max_loaded_bytes: Option<u64>,
 }
 
 impl RawConfig {
@@ -154,6 +160,8 @@ impl RawConfig {
             max_body_reads: parsed(&get, "ASCORE_MAX_BODY_READS")?,
             max_concurrent_uploads: parsed(&get, "ASCORE_MAX_CONCURRENT_UPLOADS")?,
             recent_answers: parsed(&get, "ASCORE_RECENT_ANSWERS")?,
+            max_loaded_scenes: parsed(&get, "ASCORE_MAX_LOADED_SCENES")?,
+            max_loaded_bytes: parsed(&get, "ASCORE_MAX_LOADED_BYTES")?,
         })
     }
 
@@ -195,6 +203,8 @@ impl RawConfig {
             max_body_reads: over.max_body_reads.or(self.max_body_reads),
             max_concurrent_uploads: over.max_concurrent_uploads.or(self.max_concurrent_uploads),
             recent_answers: over.recent_answers.or(self.recent_answers),
+            max_loaded_scenes: over.max_loaded_scenes.or(self.max_loaded_scenes),
+            max_loaded_bytes: over.max_loaded_bytes.or(self.max_loaded_bytes),
         }
     }
 }
@@ -245,6 +255,8 @@ pub struct ServeConfig {
     pub transport: TransportLimits,
     /// Last answers kept per scene for the status page (0: none).
     pub recent_answers: usize,
+    /// What may be loaded at once (`max_loaded_scenes`, `max_loaded_bytes`).
+    pub scene_budget: LoadBudget,
 }
 
 /// Bounds that keep slow, stalled or greedy clients from holding the server (issue 18). Defaults in
@@ -471,6 +483,10 @@ impl ServeConfig {
                         crate::status::MAX_RECENT_ANSWERS
                     )));
                 }
+            },
+            scene_budget: LoadBudget {
+                max_scenes: raw.max_loaded_scenes.filter(|&n| n > 0),
+                max_bytes: raw.max_loaded_bytes.filter(|&n| n > 0),
             },
         })
     }

@@ -5,7 +5,8 @@
 //! `stage`, `outcome`, `operation` and `code` take values from fixed sets.
 
 use prometheus::{
-    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry, TextEncoder,
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts, Registry,
+    TextEncoder,
 };
 
 use crate::localize::Localization;
@@ -46,8 +47,15 @@ pub struct Metrics {
     pub grpc_errors_total: IntCounterVec,
     /// `ascore_scene_operations_total{operation, outcome}`; operation `register`, `replace`, `delete`.
     pub scene_operations_total: IntCounterVec,
-    /// `ascore_scenes_loaded`.
+    /// `ascore_scenes_loaded`: scenes whose model is in memory.
     pub scenes_loaded: IntGauge,
+    /// `ascore_scenes_registered`: scenes registered, loaded or on the store only (`max_loaded_scenes`).
+    pub scenes_registered: IntGauge,
+    /// `ascore_scene_load_seconds{scene}`: loads of a scene on the store only by a query (the wait an evicted
+    /// scene's next query adds).
+    pub scene_load_seconds: HistogramVec,
+    /// `ascore_scene_evictions_total`: models unloaded to fit the memory budget.
+    pub scene_evictions_total: IntCounter,
     /// `ascore_http_requests_in_flight`.
     pub in_flight: IntGauge,
     /// `ascore_compute_queue_depth`: jobs admitted and waiting for a worker.
@@ -146,7 +154,29 @@ impl Metrics {
                 ),
                 scenes_loaded: registered(
                     &registry,
-                    IntGauge::new("ascore_scenes_loaded", "Scenes loaded.")?,
+                    IntGauge::new("ascore_scenes_loaded", "Scenes whose model is loaded.")?,
+                ),
+                scenes_registered: registered(
+                    &registry,
+                    IntGauge::new("ascore_scenes_registered", "Scenes registered, loaded or not.")?,
+                ),
+                scene_load_seconds: registered(
+                    &registry,
+                    HistogramVec::new(
+                        HistogramOpts::new(
+                            "ascore_scene_load_seconds",
+                            "Loads of a scene that was not in memory, made by its query.",
+                        )
+                        .buckets(vec![0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0]),
+                        &["scene"],
+                    )?,
+                ),
+                scene_evictions_total: registered(
+                    &registry,
+                    IntCounter::new(
+                        "ascore_scene_evictions_total",
+                        "Models unloaded to fit the memory budget.",
+                    )?,
                 ),
                 in_flight: registered(
                     &registry,
@@ -186,6 +216,18 @@ impl Metrics {
         }
     }
 
+    /// The scene gauges: registered scenes and those loaded.
+    pub fn set_scene_counts(&self, registered: usize, loaded: usize) {
+        self.scenes_registered.set(registered as i64);
+        self.scenes_loaded.set(loaded as i64);
+    }
+
+    /// A query's load of `scene`: its duration and the evictions it made.
+    pub fn observe_scene_load(&self, scene: &str, seconds: f64, evicted: usize) {
+        self.scene_load_seconds.with_label_values(&[scene]).observe(seconds);
+        self.scene_evictions_total.inc_by(evicted as u64);
+    }
+
     /// Drops every series labelled with a deleted scene, so labels stay bounded by the registered scenes.
     pub fn forget_scene(&self, scene: &str) {
         // `remove_label_values` fails only for series that never existed (a scene never queried): nothing to do.
@@ -199,6 +241,7 @@ impl Metrics {
         }
         let _ = self.inlier_ratio.remove_label_values(&[scene]);
         let _ = self.confidence.remove_label_values(&[scene]);
+        let _ = self.scene_load_seconds.remove_label_values(&[scene]);
         for reason in NOT_LOCALIZED_REASONS {
             let _ = self.not_localized_total.remove_label_values(&[scene, reason]);
         }

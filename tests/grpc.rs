@@ -453,6 +453,7 @@ fn scenes_over_grpc_put_get_list_delete_with_health_and_reflection() {
         let got_summary = got.summary.expect("summary");
         assert_eq!(got_summary.sha256, http["sha256"].as_str().expect("sha256"));
         assert_eq!(got_summary.loaded_at, http["loaded_at"].as_str().expect("loaded_at"));
+        assert_eq!((got_summary.state.as_str(), http["state"].as_str()), ("loaded", Some("loaded")));
         assert_eq!(got_summary.input_width, http["input_width"].as_u64().expect("width"));
         let contract: Value = serde_json::from_str(&got.contract_json).expect("contract JSON");
         assert_eq!(contract, http["contract"]);

@@ -13,7 +13,7 @@ use super::problem::{Problem, ProblemDetails};
 use super::{AppState, bearer, check_declared_length, drain};
 use crate::Error;
 use crate::model::EncoderNotice;
-use crate::scene::Scene;
+use crate::scene::SceneEntry;
 
 /// A registered scene.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
@@ -32,10 +32,13 @@ pub struct SceneSummary {
     pub size_bytes: u64,
     /// SHA-256 of the ONNX file, lowercase hex.
     pub sha256: String,
-    /// When this model was loaded, RFC 3339 UTC.
-    pub loaded_at: String,
-    /// Runtime serving it (`tract`).
+    /// When its model was loaded, RFC 3339 UTC; null while it is on the store only.
+    pub loaded_at: Option<String>,
+    /// Runtime serving it (`tract` or `ort`).
     pub backend: String,
+    /// `loaded` (in memory) or `on_store` (not loaded yet, or evicted by the memory budget `max_loaded_scenes` /
+    /// `max_loaded_bytes`; its next query loads it).
+    pub state: String,
     /// The pretrained encoder whose third-party weights the file embeds, with their licence (the full text is
     /// in the contract's `architecture.encoder.licence_text`); null for a scene trained from scratch.
     pub embedded_encoder: Option<EncoderNotice>,
@@ -59,8 +62,8 @@ pub struct SceneList {
     pub scenes: Vec<SceneSummary>,
 }
 
-fn summary(scene: &Scene) -> SceneSummary {
-    let contract = &scene.model.contract;
+fn summary(scene: &SceneEntry) -> SceneSummary {
+    let contract = &scene.contract;
     SceneSummary {
         id: scene.id.to_string(),
         mode: contract.mode.clone(),
@@ -69,14 +72,15 @@ fn summary(scene: &Scene) -> SceneSummary {
         parameters: contract.parameters,
         size_bytes: scene.info.size_bytes,
         sha256: scene.info.sha256.clone(),
-        loaded_at: scene.info.loaded_at_rfc3339(),
-        backend: scene.model.backend_name().to_owned(),
+        loaded_at: scene.loaded_at_rfc3339(),
+        backend: scene.backend.to_owned(),
+        state: scene.state.label().to_owned(),
         embedded_encoder: contract.encoder.clone(),
     }
 }
 
-fn details(scene: &Scene) -> SceneDetails {
-    SceneDetails { summary: summary(scene), contract: scene.model.contract.raw.clone() }
+fn details(scene: &SceneEntry) -> SceneDetails {
+    SceneDetails { summary: summary(scene), contract: scene.contract.raw.clone() }
 }
 
 /// Lists the registered scenes.
@@ -85,7 +89,7 @@ fn details(scene: &Scene) -> SceneDetails {
     (status = 401, description = "Missing or wrong query token", body = ProblemDetails, content_type = "application/problem+json"),
 ), security((), ("bearer" = [])))]
 pub async fn list(State(state): State<AppState>, headers: HeaderMap) -> Result<Json<SceneList>, Problem> {
-    let scenes = state.service.scenes(bearer(&headers))?.iter().map(|s| summary(s)).collect();
+    let scenes = state.service.scenes(bearer(&headers))?.iter().map(summary).collect();
     Ok(Json(SceneList { scenes }))
 }
 

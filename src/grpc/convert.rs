@@ -2,7 +2,7 @@
 
 use super::proto;
 use crate::localize::Localization;
-use crate::scene::Scene;
+use crate::scene::SceneEntry;
 
 /// The JSON name of a serde enum (`opencv`, `confident`, ...), the one HTTP sends.
 fn json_name<T: serde::Serialize>(value: &T) -> String {
@@ -53,8 +53,8 @@ impl From<&Localization> for proto::Localization {
 }
 
 /// A scene's summary (HTTP's `SceneSummary`).
-pub fn summary(scene: &Scene) -> proto::SceneSummary {
-    let contract = &scene.model.contract;
+pub fn summary(scene: &SceneEntry) -> proto::SceneSummary {
+    let contract = &scene.contract;
     proto::SceneSummary {
         id: scene.id.to_string(),
         mode: contract.mode.clone(),
@@ -63,8 +63,9 @@ pub fn summary(scene: &Scene) -> proto::SceneSummary {
         parameters: contract.parameters,
         size_bytes: scene.info.size_bytes,
         sha256: scene.info.sha256.clone(),
-        loaded_at: scene.info.loaded_at_rfc3339(),
-        backend: scene.model.backend_name().to_owned(),
+        loaded_at: scene.loaded_at_rfc3339().unwrap_or_default(),
+        backend: scene.backend.to_owned(),
+        state: scene.state.label().to_owned(),
         embedded_encoder: contract
             .encoder
             .as_ref()
@@ -73,6 +74,6 @@ pub fn summary(scene: &Scene) -> proto::SceneSummary {
 }
 
 /// A scene with its contract (HTTP's `SceneDetails`; the contract as JSON text).
-pub fn details(scene: &Scene) -> proto::SceneDetails {
-    proto::SceneDetails { summary: Some(summary(scene)), contract_json: scene.model.contract.raw.to_string() }
+pub fn details(scene: &SceneEntry) -> proto::SceneDetails {
+    proto::SceneDetails { summary: Some(summary(scene)), contract_json: scene.contract.raw.to_string() }
 }

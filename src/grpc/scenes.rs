@@ -66,7 +66,7 @@ impl scenes_server::Scenes for Scenes {
     ) -> Result<Response<proto::SceneList>, Status> {
         let scenes =
             self.service.scenes(bearer(request.metadata())).map_err(|e| counted(&self.service.metrics, e))?;
-        Ok(Response::new(proto::SceneList { scenes: scenes.iter().map(|s| summary(s)).collect() }))
+        Ok(Response::new(proto::SceneList { scenes: scenes.iter().map(summary).collect() }))
     }
 
     async fn get(

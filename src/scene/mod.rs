@@ -1,5 +1,6 @@
-//! Scenes: validated ids ([`SceneId`]), the files on disk ([`SceneStore`]), the loaded models that queries
-//! use ([`SceneRegistry`]) and the demo scenes bundled with the binary ([`bundled`]).
+//! Scenes: validated ids ([`SceneId`]), the files on disk ([`SceneStore`]), the registered scenes with the
+//! models that queries use, loaded within a memory budget ([`SceneRegistry`], [`LoadBudget`]), and the demo scenes
+//! bundled with the binary ([`bundled`]).
 //!
 //! A scene is one ONNX file `<id>.onnx` in the scene directory, with its contract embedded. Registration builds
 //! and warms the model off any lock, persists the file atomically, then swaps the registry's `Arc`: queries that
@@ -11,5 +12,5 @@ mod registry;
 mod store;
 
 pub use id::SceneId;
-pub use registry::{Scene, SceneInfo, SceneRegistry};
+pub use registry::{LoadBudget, LoadReport, Scene, SceneEntry, SceneInfo, SceneRegistry, SceneState};
 pub use store::SceneStore;

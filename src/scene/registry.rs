@@ -1,34 +1,40 @@
-//! The loaded scenes: a map from id to `Arc<Scene>` behind a short-held lock.
+//! The registered scenes: every scene file of the store, each with its contract and, when loaded, its model,
+//! behind a short-held lock.
 //!
 //! Registration builds the model (parse, contract, plan, warm-up) with no lock held, then persists the file and
-//! swaps the map entry under one write lock, so the directory and the map agree and a failed upload changes
-//! neither. Queries clone the `Arc` and finish on the model they started with.
+//! swaps the entry under one write lock, so the directory and the registry agree and a failed upload changes
+//! neither. Queries clone the model's `Arc` and finish on the model they started with.
+//!
+//! Memory budget (issue 15, [`LoadBudget`]): with a bound on loaded scenes or on their file bytes, scenes load at
+//! start while they fit, the others on their first query ([`SceneRegistry::model`], blocking: run it on a compute
+//! worker), and the least recently used loaded scenes are evicted to make room. An evicted scene keeps its entry
+//! (contract and file facts) and reloads on its next query; its memory is freed when the last query holding it
+//! finishes.
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
-use std::time::{SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use sha2::{Digest, Sha256};
 
 use super::{SceneId, SceneStore};
 use crate::Error;
-use crate::model::{BackendOptions, SceneModel};
+use crate::model::{BackendKind, BackendOptions, Contract, SceneModel, read_onnx};
 
-/// What is known about a registered scene besides its model.
+/// Facts of a scene file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SceneInfo {
     /// Size of the ONNX file in bytes.
     pub size_bytes: u64,
     /// SHA-256 of the ONNX file, lowercase hex.
     pub sha256: String,
-    /// When this model was loaded.
-    pub loaded_at: SystemTime,
 }
 
 impl SceneInfo {
-    /// `loaded_at` as an RFC 3339 UTC timestamp with seconds.
-    pub fn loaded_at_rfc3339(&self) -> String {
-        rfc3339(self.loaded_at)
+    fn of(bytes: &[u8]) -> Self {
+        let sha256 = Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect();
+        Self { size_bytes: bytes.len() as u64, sha256 }
     }
 }
 
@@ -48,7 +54,7 @@ fn rfc3339(time: SystemTime) -> String {
     format!("{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
 }
 
-/// A registered scene.
+/// A loaded scene: what a query runs on.
 #[derive(Debug)]
 pub struct Scene {
     /// Its id.
@@ -57,16 +63,130 @@ pub struct Scene {
     pub model: SceneModel,
     /// File facts.
     pub info: SceneInfo,
+    /// When this model was loaded.
+    pub loaded_at: SystemTime,
+    /// Declared last, so dropped after the model: hands its memory back (see [`release_freed_memory`]).
+    _release: ReleaseOnDrop,
 }
 
 impl Scene {
     /// Builds a scene from the bytes of an ONNX file (see [`SceneModel::from_onnx_bytes`]).
     pub fn from_onnx_bytes(id: SceneId, bytes: &[u8], options: &BackendOptions) -> Result<Self, Error> {
         let model = SceneModel::from_onnx_bytes(bytes, options)?;
-        let sha256 = Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect();
-        let info = SceneInfo { size_bytes: bytes.len() as u64, sha256, loaded_at: SystemTime::now() };
-        Ok(Self { id, model, info })
+        Ok(Self {
+            id,
+            model,
+            info: SceneInfo::of(bytes),
+            loaded_at: SystemTime::now(),
+            _release: ReleaseOnDrop,
+        })
     }
+}
+
+/// Calls [`release_freed_memory`] when dropped: a scene's model is freed when the last query holding it ends
+/// (after an eviction, a replacement or a delete), and this runs right after.
+#[derive(Debug)]
+struct ReleaseOnDrop;
+
+impl Drop for ReleaseOnDrop {
+    fn drop(&mut self) {
+        release_freed_memory();
+    }
+}
+
+/// Hands memory freed by dropped models back to the operating system. glibc's allocator keeps freed heap in
+/// its arenas, so resident memory stays where it was after a model of tens of MiB is freed (measured: deleting 5
+/// of 6 loaded demo scenes freed nothing; `tests/scene_budget.rs`); `malloc_trim(0)` returns the free pages of
+/// every arena. Other allocators and platforms need nothing here.
+pub fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[allow(unsafe_code)]
+    // SAFETY: malloc_trim takes no pointer and only walks the allocator's own free lists, under its locks.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
+/// Whether a registered scene's model is in memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SceneState {
+    /// Loaded: queries run at once.
+    Loaded,
+    /// On the store only (not loaded yet, or evicted): the next query loads it.
+    OnStore,
+}
+
+impl SceneState {
+    /// `loaded` or `on_store`, as the APIs show it.
+    pub fn label(self) -> &'static str {
+        match self {
+            SceneState::Loaded => "loaded",
+            SceneState::OnStore => "on_store",
+        }
+    }
+}
+
+/// What the registry knows of a scene, loaded or not: what listings show.
+#[derive(Debug, Clone)]
+pub struct SceneEntry {
+    /// Its id.
+    pub id: SceneId,
+    /// File facts.
+    pub info: SceneInfo,
+    /// Its validated contract.
+    pub contract: Arc<Contract>,
+    /// Runtime that serves (or will serve) it: `tract` or `ort`.
+    pub backend: &'static str,
+    /// Loaded or on the store only.
+    pub state: SceneState,
+    /// When its current model was loaded; `None` when it is not loaded.
+    pub loaded_at: Option<SystemTime>,
+}
+
+impl SceneEntry {
+    /// `loaded_at` as an RFC 3339 UTC timestamp with seconds.
+    pub fn loaded_at_rfc3339(&self) -> Option<String> {
+        self.loaded_at.map(rfc3339)
+    }
+}
+
+/// Bounds on what is loaded at once; `None` is no bound. Defaults: none (every scene stays loaded).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LoadBudget {
+    /// Scenes loaded at once (`max_loaded_scenes`).
+    pub max_scenes: Option<usize>,
+    /// Sum of the loaded scenes' file sizes in bytes (`max_loaded_bytes`): a model holds its weights once, so its
+    /// file size is its memory to within the plans' scratch, which depends on the workers, not the scene count.
+    pub max_bytes: Option<u64>,
+}
+
+impl LoadBudget {
+    fn fits(&self, scenes: usize, bytes: u64) -> bool {
+        self.max_scenes.is_none_or(|n| scenes <= n) && self.max_bytes.is_none_or(|n| bytes <= n)
+    }
+
+    /// Whether any bound is set.
+    pub fn is_bounded(&self) -> bool {
+        self.max_scenes.is_some() || self.max_bytes.is_some()
+    }
+}
+
+/// What a query's load of an unloaded scene did (for its metrics and log).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoadReport {
+    /// Time to read, build and warm the model.
+    pub duration: Duration,
+    /// Scenes evicted to make room, least recently used first.
+    pub evicted: Vec<SceneId>,
+}
+
+#[derive(Debug)]
+struct Slot {
+    info: SceneInfo,
+    contract: Arc<Contract>,
+    model: Option<Arc<Scene>>,
+    /// The registry's clock at the last query (or load): the eviction order.
+    last_used: AtomicU64,
 }
 
 /// The registered scenes and their store.
@@ -74,9 +194,13 @@ impl Scene {
 pub struct SceneRegistry {
     store: SceneStore,
     backend: BackendOptions,
-    scenes: RwLock<BTreeMap<SceneId, Arc<Scene>>>,
-    /// Serialises persist-and-swap (and delete) so that file and map change together.
+    budget: LoadBudget,
+    slots: RwLock<BTreeMap<SceneId, Slot>>,
+    clock: AtomicU64,
+    /// Serialises persist-and-swap (and delete) so that file and registry change together.
     writes: Mutex<()>,
+    /// Serialises loads on query, so that concurrent queries of an unloaded scene load it once.
+    loads: Mutex<()>,
 }
 
 fn poisoned<T>(_: T) -> Error {
@@ -84,20 +208,55 @@ fn poisoned<T>(_: T) -> Error {
 }
 
 impl SceneRegistry {
-    /// Opens the store and loads every scene file in it. A file that does not load is reported in the second
-    /// value and skipped (it stays on disk for an operator to inspect).
-    pub fn open(store: SceneStore, backend: BackendOptions) -> Result<(Self, Vec<(SceneId, Error)>), Error> {
-        let mut scenes = BTreeMap::new();
+    /// Opens the store and registers every scene file in it; the models are loaded in id order while `budget`
+    /// allows, the rest are read for their contract only. A file that does not load (or whose contract does not
+    /// read) is reported in the second value and skipped (it stays on disk for an operator to inspect).
+    pub fn open(
+        store: SceneStore,
+        backend: BackendOptions,
+        budget: LoadBudget,
+    ) -> Result<(Self, Vec<(SceneId, Error)>), Error> {
+        let mut slots = BTreeMap::new();
         let mut failures = Vec::new();
+        let (mut loaded, mut loaded_bytes) = (0, 0);
         for id in store.list()? {
-            match store.read(&id).and_then(|bytes| Scene::from_onnx_bytes(id.clone(), &bytes, &backend)) {
-                Ok(scene) => {
-                    scenes.insert(id, Arc::new(scene));
+            let bytes = match store.read(&id) {
+                Ok(bytes) => bytes,
+                Err(error) => {
+                    failures.push((id, error));
+                    continue;
+                }
+            };
+            let slot = if budget.fits(loaded + 1, loaded_bytes + bytes.len() as u64) {
+                Scene::from_onnx_bytes(id.clone(), &bytes, &backend).map(|scene| {
+                    loaded += 1;
+                    loaded_bytes += scene.info.size_bytes;
+                    Slot::loaded(Arc::new(scene), 0)
+                })
+            } else {
+                read_onnx(&bytes).map(|(_, contract)| Slot {
+                    info: SceneInfo::of(&bytes),
+                    contract: Arc::new(contract),
+                    model: None,
+                    last_used: AtomicU64::new(0),
+                })
+            };
+            match slot {
+                Ok(slot) => {
+                    slots.insert(id, slot);
                 }
                 Err(error) => failures.push((id, error)),
             }
         }
-        let registry = Self { store, backend, scenes: RwLock::new(scenes), writes: Mutex::new(()) };
+        let registry = Self {
+            store,
+            backend,
+            budget,
+            slots: RwLock::new(slots),
+            clock: AtomicU64::new(1),
+            writes: Mutex::new(()),
+            loads: Mutex::new(()),
+        };
         Ok((registry, failures))
     }
 
@@ -106,20 +265,48 @@ impl SceneRegistry {
         &self.store
     }
 
-    /// The scene registered as `id`.
-    pub fn get(&self, id: &SceneId) -> Result<Arc<Scene>, Error> {
-        let scenes = self.scenes.read().map_err(poisoned)?;
-        scenes.get(id).cloned().ok_or_else(|| Error::SceneNotFound(id.to_string()))
+    /// The memory budget.
+    pub fn budget(&self) -> LoadBudget {
+        self.budget
     }
 
-    /// All registered scenes, by id.
-    pub fn list(&self) -> Result<Vec<Arc<Scene>>, Error> {
-        Ok(self.scenes.read().map_err(poisoned)?.values().cloned().collect())
+    fn backend_name(&self) -> &'static str {
+        match self.backend.kind {
+            BackendKind::Tract => "tract",
+            BackendKind::Ort => "ort",
+        }
+    }
+
+    fn tick(&self) -> u64 {
+        self.clock.fetch_add(1, Ordering::Relaxed)
+    }
+
+    fn entry_of(&self, id: &SceneId, slot: &Slot) -> SceneEntry {
+        SceneEntry {
+            id: id.clone(),
+            info: slot.info.clone(),
+            contract: slot.contract.clone(),
+            backend: slot.model.as_ref().map_or(self.backend_name(), |scene| scene.model.backend_name()),
+            state: if slot.model.is_some() { SceneState::Loaded } else { SceneState::OnStore },
+            loaded_at: slot.model.as_ref().map(|scene| scene.loaded_at),
+        }
+    }
+
+    /// The entry of scene `id`, loaded or not (loads nothing).
+    pub fn entry(&self, id: &SceneId) -> Result<SceneEntry, Error> {
+        let slots = self.slots.read().map_err(poisoned)?;
+        let slot = slots.get(id).ok_or_else(|| Error::SceneNotFound(id.to_string()))?;
+        Ok(self.entry_of(id, slot))
+    }
+
+    /// Every registered scene's entry, by id.
+    pub fn list(&self) -> Result<Vec<SceneEntry>, Error> {
+        Ok(self.slots.read().map_err(poisoned)?.iter().map(|(id, slot)| self.entry_of(id, slot)).collect())
     }
 
     /// Number of registered scenes.
     pub fn len(&self) -> usize {
-        self.scenes.read().map(|s| s.len()).unwrap_or(0)
+        self.slots.read().map(|s| s.len()).unwrap_or(0)
     }
 
     /// Whether no scene is registered.
@@ -127,26 +314,129 @@ impl SceneRegistry {
         self.len() == 0
     }
 
-    /// Builds the scene from `bytes` (blocking: plan building and warm-up take up to seconds), then persists
-    /// it and swaps it in. Returns the scene and whether it replaced one. On error nothing changes.
-    pub fn register(&self, id: SceneId, bytes: &[u8]) -> Result<(Arc<Scene>, bool), Error> {
-        let scene = Arc::new(Scene::from_onnx_bytes(id.clone(), bytes, &self.backend)?);
-        let _write = self.writes.lock().map_err(poisoned)?;
-        self.store.write(&id, bytes)?;
-        let replaced = self.scenes.write().map_err(poisoned)?.insert(id, scene.clone()).is_some();
-        Ok((scene, replaced))
+    /// Number of scenes whose model is loaded.
+    pub fn loaded(&self) -> usize {
+        self.slots.read().map(|s| s.values().filter(|slot| slot.model.is_some()).count()).unwrap_or(0)
     }
 
-    /// Removes a scene from the map and the directory.
-    pub fn remove(&self, id: &SceneId) -> Result<(), Error> {
-        let _write = self.writes.lock().map_err(poisoned)?;
-        let in_map = self.scenes.read().map_err(poisoned)?.contains_key(id);
-        if !in_map {
-            return Err(Error::SceneNotFound(id.to_string()));
+    /// The model of scene `id` for a query, loading it when it is on the store only (blocking: reading,
+    /// building and warming a model takes up to seconds) and evicting the least recently used scenes beyond the
+    /// budget. The report is `Some` when this call loaded it.
+    pub fn model(&self, id: &SceneId) -> Result<(Arc<Scene>, Option<LoadReport>), Error> {
+        if let Some(scene) = self.loaded_model(id)? {
+            return Ok((scene, None));
         }
-        self.store.remove(id)?;
-        self.scenes.write().map_err(poisoned)?.remove(id);
+        let _load = self.loads.lock().map_err(poisoned)?;
+        if let Some(scene) = self.loaded_model(id)? {
+            return Ok((scene, None)); // another query loaded it while this one waited
+        }
+        let started = Instant::now();
+        // Room first, so that resident memory stays within the budget while the model is built (a query's load
+        // fails only on a file that the store held valid, and then nothing was lost but a reload).
+        let mut evicted = {
+            let mut slots = self.slots.write().map_err(poisoned)?;
+            let size = slots.get(id).ok_or_else(|| Error::SceneNotFound(id.to_string()))?.info.size_bytes;
+            self.evict_to_fit(&mut slots, id, 1, size)
+        };
+        let bytes = self.store.read(id)?;
+        let scene = Arc::new(Scene::from_onnx_bytes(id.clone(), &bytes, &self.backend)?);
+        {
+            let _write = self.writes.lock().map_err(poisoned)?;
+            let mut slots = self.slots.write().map_err(poisoned)?;
+            let slot = slots.get_mut(id).ok_or_else(|| Error::SceneNotFound(id.to_string()))?;
+            if let Some(current) = &slot.model {
+                return Ok((current.clone(), None)); // replaced by an upload meanwhile, which loaded it
+            }
+            if slot.info.sha256 != scene.info.sha256 {
+                // Replaced while this file was read: the entry is the new file's and the store holds it.
+                return Err(Error::Internal(format!("scene {id} was replaced while it loaded; retry")));
+            }
+            slot.model = Some(scene.clone());
+            slot.last_used.store(self.tick(), Ordering::Relaxed);
+            // An upload may have loaded another scene meanwhile.
+            evicted.extend(self.evict_to_fit(&mut slots, id, 0, 0));
+        }
+        Ok((scene, Some(LoadReport { duration: started.elapsed(), evicted })))
+    }
+
+    fn loaded_model(&self, id: &SceneId) -> Result<Option<Arc<Scene>>, Error> {
+        let slots = self.slots.read().map_err(poisoned)?;
+        let slot = slots.get(id).ok_or_else(|| Error::SceneNotFound(id.to_string()))?;
+        if slot.model.is_some() {
+            slot.last_used.store(self.tick(), Ordering::Relaxed);
+        }
+        Ok(slot.model.clone())
+    }
+
+    /// Unloads the least recently used scenes other than `keep` until the loaded ones, plus `extra_scenes` of
+    /// `extra_bytes` about to load, fit the budget.
+    fn evict_to_fit(
+        &self,
+        slots: &mut BTreeMap<SceneId, Slot>,
+        keep: &SceneId,
+        extra_scenes: usize,
+        extra_bytes: u64,
+    ) -> Vec<SceneId> {
+        let mut evicted = Vec::new();
+        loop {
+            let loaded = slots.values().filter(|s| s.model.is_some());
+            let (count, bytes) = loaded.fold((0, 0), |(n, b), s| (n + 1, b + s.info.size_bytes));
+            if self.budget.fits(count + extra_scenes, bytes + extra_bytes) {
+                return evicted;
+            }
+            let victim = slots
+                .iter_mut()
+                .filter(|(id, slot)| slot.model.is_some() && *id != keep)
+                .min_by_key(|(_, slot)| slot.last_used.load(Ordering::Relaxed));
+            match victim {
+                Some((id, slot)) => {
+                    slot.model = None;
+                    evicted.push(id.clone());
+                }
+                None => return evicted, // `keep` alone is over the budget: it is served anyway
+            }
+        }
+    }
+
+    /// Builds the scene from `bytes` (blocking: plan building and warm-up take up to seconds), then persists
+    /// it and swaps it in, loaded (evicting others beyond the budget). Returns its entry and whether it replaced
+    /// one. On error nothing changes.
+    pub fn register(&self, id: SceneId, bytes: &[u8]) -> Result<(SceneEntry, bool), Error> {
+        let scene = Arc::new(Scene::from_onnx_bytes(id.clone(), bytes, &self.backend)?);
+        let entry = {
+            let _write = self.writes.lock().map_err(poisoned)?;
+            self.store.write(&id, bytes)?;
+            let mut slots = self.slots.write().map_err(poisoned)?;
+            let slot = Slot::loaded(scene, self.tick());
+            let replaced = slots.insert(id.clone(), slot).is_some();
+            self.evict_to_fit(&mut slots, &id, 0, 0);
+            (self.entry_of(&id, &slots[&id]), replaced)
+        };
+        Ok(entry)
+    }
+
+    /// Removes a scene from the registry and the directory.
+    pub fn remove(&self, id: &SceneId) -> Result<(), Error> {
+        {
+            let _write = self.writes.lock().map_err(poisoned)?;
+            if !self.slots.read().map_err(poisoned)?.contains_key(id) {
+                return Err(Error::SceneNotFound(id.to_string()));
+            }
+            self.store.remove(id)?;
+            self.slots.write().map_err(poisoned)?.remove(id);
+        }
         Ok(())
+    }
+}
+
+impl Slot {
+    fn loaded(scene: Arc<Scene>, clock: u64) -> Self {
+        Self {
+            info: scene.info.clone(),
+            contract: Arc::new(scene.model.contract.clone()),
+            model: Some(scene),
+            last_used: AtomicU64::new(clock),
+        }
     }
 }
 
@@ -154,6 +444,77 @@ impl SceneRegistry {
 mod tests {
     use super::*;
     use std::time::Duration;
+
+    fn demo_bytes() -> Vec<u8> {
+        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/models/redkitchen.onnx")).expect("bundled demo")
+    }
+
+    fn id(s: &str) -> SceneId {
+        SceneId::parse(s).expect("valid id")
+    }
+
+    fn registry_of(ids: &[&str], budget: LoadBudget) -> (tempfile::TempDir, SceneRegistry) {
+        let dir = tempfile::tempdir().expect("tempdir");
+        for name in ids {
+            std::fs::write(dir.path().join(format!("{name}.onnx")), demo_bytes()).expect("scene file");
+        }
+        let store = SceneStore::open(dir.path()).expect("store");
+        let (registry, failures) =
+            SceneRegistry::open(store, BackendOptions::default(), budget).expect("open");
+        assert!(failures.is_empty(), "{failures:?}");
+        (dir, registry)
+    }
+
+    fn states(registry: &SceneRegistry) -> Vec<&'static str> {
+        registry.list().expect("list").iter().map(|e| e.state.label()).collect()
+    }
+
+    #[test]
+    fn the_least_recently_queried_scene_is_evicted_first_and_reloads_on_its_next_query() {
+        let budget = LoadBudget { max_scenes: Some(2), max_bytes: None };
+        let (_dir, registry) = registry_of(&["a", "b", "c"], budget);
+        assert_eq!(states(&registry), ["loaded", "loaded", "on_store"]);
+        let (_, load) = registry.model(&id("a")).expect("a");
+        assert!(load.is_none(), "a was loaded at start");
+        let (_, load) = registry.model(&id("c")).expect("c");
+        assert_eq!(load.expect("c loads").evicted, [id("b")], "b was used least recently");
+        assert_eq!(states(&registry), ["loaded", "on_store", "loaded"]);
+        let (scene, load) = registry.model(&id("b")).expect("b");
+        assert_eq!(load.expect("b reloads").evicted, [id("a")]);
+        assert_eq!(scene.id, id("b"));
+        let entry = registry.entry(&id("a")).expect("entry");
+        assert_eq!((entry.state, entry.loaded_at), (SceneState::OnStore, None));
+        assert_eq!(entry.info.size_bytes, demo_bytes().len() as u64, "an evicted scene keeps its facts");
+        assert_eq!((registry.len(), registry.loaded()), (3, 2));
+        assert!(matches!(registry.model(&id("x")), Err(Error::SceneNotFound(_))));
+    }
+
+    #[test]
+    fn a_byte_budget_counts_file_sizes_and_a_scene_over_it_alone_is_still_served() {
+        let size = demo_bytes().len() as u64;
+        let (_dir, registry) =
+            registry_of(&["a", "b"], LoadBudget { max_scenes: None, max_bytes: Some(size) });
+        assert_eq!(states(&registry), ["loaded", "on_store"]);
+        registry.model(&id("b")).expect("b");
+        assert_eq!(states(&registry), ["on_store", "loaded"]);
+        let (_dir, tiny) = registry_of(&["a"], LoadBudget { max_scenes: None, max_bytes: Some(1) });
+        assert_eq!(states(&tiny), ["on_store"]);
+        let (_, load) = tiny.model(&id("a")).expect("served although over the budget alone");
+        assert!(load.expect("loaded").evicted.is_empty());
+    }
+
+    #[test]
+    fn an_upload_is_loaded_and_evicts_and_without_a_budget_everything_stays_loaded() {
+        let (_dir, registry) = registry_of(&["a"], LoadBudget { max_scenes: Some(1), max_bytes: None });
+        let (entry, replaced) = registry.register(id("b"), &demo_bytes()).expect("register");
+        assert!(!replaced && entry.state == SceneState::Loaded && entry.loaded_at.is_some());
+        assert_eq!(states(&registry), ["on_store", "loaded"]);
+        registry.remove(&id("b")).expect("remove");
+        assert_eq!(states(&registry), ["on_store"]);
+        let (_dir, unbounded) = registry_of(&["a", "b", "c"], LoadBudget::default());
+        assert_eq!(states(&unbounded), ["loaded", "loaded", "loaded"]);
+        assert!(!LoadBudget::default().is_bounded());
+    }
 
     #[test]
     fn rfc3339_matches_known_instants() {

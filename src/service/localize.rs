@@ -2,14 +2,13 @@
 //! compute pool within `request_timeout_ms` ([`Service::localize`]); answers and errors are counted in the metrics
 //! and the status page's record, whatever the transport.
 
-use std::sync::Arc;
 use std::time::SystemTime;
 
 use super::{Scope, Service};
 use crate::Error;
 use crate::geometry::Camera;
 use crate::localize::{Localization, LocalizeOptions, localize as run_pipeline};
-use crate::scene::{Scene, SceneId};
+use crate::scene::SceneId;
 
 /// The transport a query came by: the `transport` label of its metrics.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -30,12 +29,12 @@ impl Transport {
     }
 }
 
-/// A query that passed the checks made before its body is read: its scene, the answer's options and the
-/// transport it came by.
+/// A query that passed the checks made before its body is read: its (registered) scene, the answer's options and
+/// the transport it came by. The scene's model is taken when the query runs, so that a scene on the store only
+/// loads on a worker (`SceneRegistry::model`).
 #[derive(Debug, Clone)]
 pub struct LocalizeTarget {
     id: SceneId,
-    scene: Arc<Scene>,
     options: LocalizeOptions,
     transport: Transport,
 }
@@ -59,8 +58,8 @@ impl Service {
     ) -> Result<LocalizeTarget, Error> {
         self.authorize(Scope::Query, token)?;
         let id = SceneId::parse(scene)?;
-        let scene = self.registry.get(&id)?;
-        Ok(LocalizeTarget { id, scene, options: options()?, transport })
+        self.registry.entry(&id)?;
+        Ok(LocalizeTarget { id, options: options()?, transport })
     }
 
     /// Counts a query of `target`'s scene that ended in `error` (the `error` outcome, and the status page's
@@ -87,8 +86,9 @@ impl Service {
     }
 
     /// Localizes `image` (JPEG or PNG bytes) taken with `camera` (validated by [`super::input::camera`]): takes a
-    /// compute place (or `overloaded`), runs the pipeline within `request_timeout_ms` (or `timeout`), and records
-    /// the answer. A valid query that finds no pose is an answer, not an error.
+    /// compute place (or `overloaded`), loads the scene if it is on the store only, runs the pipeline within
+    /// `request_timeout_ms` (or `timeout`, which also bounds the load), and records the answer. A valid query that
+    /// finds no pose is an answer, not an error.
     pub async fn localize(
         &self,
         target: LocalizeTarget,
@@ -97,10 +97,17 @@ impl Service {
     ) -> Result<Localization, Error> {
         let admission = self.compute.admit().map_err(|e| self.localize_failed(&target, e))?;
         let config = self.config.clone();
+        let (registry, metrics) = (self.registry.clone(), self.metrics.clone());
         let job = {
             let target = target.clone();
             admission.run(move || {
-                let LocalizeTarget { id, scene, options, .. } = target;
+                let LocalizeTarget { id, options, .. } = target;
+                let (scene, load) = registry.model(&id)?;
+                if let Some(load) = load {
+                    metrics.observe_scene_load(id.as_str(), load.duration.as_secs_f64(), load.evicted.len());
+                    metrics.set_scene_counts(registry.len(), registry.loaded());
+                    tracing::info!(scene = %id, load_ms = load.duration.as_millis() as u64, evicted = ?load.evicted, "scene loaded for a query");
+                }
                 run_pipeline(id.as_str(), &scene.model, &image, &camera, &options, &config.pipeline)
             })
         };

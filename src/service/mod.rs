@@ -69,7 +69,7 @@ impl Service {
             }
         };
         let store = SceneStore::open(scenes_dir)?;
-        let (registry, failures) = SceneRegistry::open(store, config.inference.clone())?;
+        let (registry, failures) = SceneRegistry::open(store, config.inference.clone(), config.scene_budget)?;
         // A scene that does not load is skipped, but a runtime that cannot start (no ONNX Runtime library, no
         // CUDA provider) would fail every scene: that stops the server instead of serving nothing.
         if let Some((id, error)) = failures.iter().find(|(_, e)| e.code() == "invalid_config") {
@@ -79,7 +79,7 @@ impl Service {
             tracing::error!(scene = %id, code = error.code(), %error, "scene not loaded");
         }
         let metrics = Metrics::new();
-        metrics.scenes_loaded.set(registry.len() as i64);
+        metrics.set_scene_counts(registry.len(), registry.loaded());
         let compute =
             ComputePool::new(config.workers, config.queue_depth, config.retry_after_s, metrics.clone());
         Ok(Self {

@@ -1,13 +1,11 @@
 //! Scene operations: list, show, register or replace, delete, and the status page's data, with their metrics
 //! and logs. Registration builds and warms the model on the compute pool, off any lock (`SceneRegistry`).
 
-use std::sync::Arc;
-
 use tokio::sync::OwnedSemaphorePermit;
 
 use super::{Scope, Service};
 use crate::Error;
-use crate::scene::{Scene, SceneId};
+use crate::scene::{SceneEntry, SceneId};
 use crate::status::StatusReport;
 
 /// One of the `max_concurrent_uploads` places, held from before an upload's body is read until its model is
@@ -18,16 +16,16 @@ pub struct UploadPlace {
 }
 
 impl Service {
-    /// The registered scenes, in id order.
-    pub fn scenes(&self, token: Option<&str>) -> Result<Vec<Arc<Scene>>, Error> {
+    /// The registered scenes, loaded or not, in id order.
+    pub fn scenes(&self, token: Option<&str>) -> Result<Vec<SceneEntry>, Error> {
         self.authorize(Scope::Query, token)?;
         self.registry.list()
     }
 
-    /// One scene.
-    pub fn scene(&self, token: Option<&str>, id: &str) -> Result<Arc<Scene>, Error> {
+    /// One scene (loads nothing).
+    pub fn scene(&self, token: Option<&str>, id: &str) -> Result<SceneEntry, Error> {
         self.authorize(Scope::Query, token)?;
-        self.registry.get(&SceneId::parse(id)?)
+        self.registry.entry(&SceneId::parse(id)?)
     }
 
     /// The admin token and the scene id of an upload, checked before its body is read.
@@ -49,7 +47,7 @@ impl Service {
         place: UploadPlace,
         id: SceneId,
         bytes: impl AsRef<[u8]> + Send + 'static,
-    ) -> Result<(Arc<Scene>, bool), Error> {
+    ) -> Result<(SceneEntry, bool), Error> {
         let registry = self.registry.clone();
         let result = self.compute.run(move || registry.register(id, bytes.as_ref())).await.and_then(|r| r);
         drop(place);
@@ -59,7 +57,7 @@ impl Service {
         match result {
             Ok((scene, replaced)) => {
                 counter(if replaced { "replace" } else { "register" }, "ok");
-                self.metrics.scenes_loaded.set(self.registry.len() as i64);
+                self.metrics.set_scene_counts(self.registry.len(), self.registry.loaded());
                 // Positions in the old map mean nothing in the new one.
                 self.recent.forget(scene.id.as_str());
                 tracing::info!(scene = %scene.id, replaced, sha256 = scene.info.sha256, "scene registered");
@@ -79,7 +77,7 @@ impl Service {
         self.registry.remove(&id)?;
         self.metrics.forget_scene(id.as_str());
         self.recent.forget(id.as_str());
-        self.metrics.scenes_loaded.set(self.registry.len() as i64);
+        self.metrics.set_scene_counts(self.registry.len(), self.registry.loaded());
         self.metrics.scene_operations_total.with_label_values(&["delete", "ok"]).inc();
         tracing::info!(scene = %id, "scene deleted");
         Ok(())
@@ -92,7 +90,7 @@ impl Service {
             .registry
             .list()?
             .iter()
-            .map(|scene| self.recent.scene_status(scene.id.as_str(), &scene.model.contract))
+            .map(|scene| self.recent.scene_status(scene.id.as_str(), &scene.contract))
             .collect();
         Ok(StatusReport {
             version: env!("CARGO_PKG_VERSION").into(),

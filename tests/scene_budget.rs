@@ -1,0 +1,184 @@
+//! Issue 15's memory budget, black box: a real server on loopback with `max_loaded_scenes` 1 and two scenes.
+//! Queries alternating between them all succeed (each loads its scene and evicts the other), the listing shows
+//! which is loaded, the metrics count loads and evictions, and resident memory stays within one scene's
+//! footprint of where it was after the first loads (an evicted model is freed); deleting scenes frees theirs.
+
+use std::time::Duration;
+
+use reqwest::blocking::Client;
+use serde_json::Value;
+
+mod support;
+
+use support::{ADMIN_TOKEN, ServerProcess, demo_model, frame_jpeg, kinect_form};
+
+const SCENES: [&str; 2] = ["kitchen-a", "kitchen-b"];
+
+fn client() -> Client {
+    Client::builder().timeout(Duration::from_secs(60)).build().expect("client")
+}
+
+fn two_scenes() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for id in SCENES {
+        std::fs::write(dir.path().join(format!("{id}.onnx")), demo_model()).expect("scene file");
+    }
+    dir
+}
+
+fn states(client: &Client, server: &ServerProcess) -> Vec<(String, String, bool)> {
+    let list: Value = client.get(server.url("/v1/scenes")).send().expect("list").json().expect("json");
+    list["scenes"]
+        .as_array()
+        .expect("scenes")
+        .iter()
+        .map(|s| {
+            let id = s["id"].as_str().expect("id").to_owned();
+            (id, s["state"].as_str().expect("state").to_owned(), s["loaded_at"].is_string())
+        })
+        .collect()
+}
+
+fn localize(client: &Client, server: &ServerProcess, scene: &str, frame: usize) -> Value {
+    let response = client
+        .post(server.url(&format!("/v1/scenes/{scene}/localize")))
+        .multipart(kinect_form(frame_jpeg(frame)))
+        .send()
+        .expect("localize");
+    let status = response.status().as_u16();
+    let body: Value = response.json().expect("json");
+    assert_eq!(status, 200, "{scene}: {body}");
+    body
+}
+
+fn metric<T: std::str::FromStr>(client: &Client, server: &ServerProcess, line_start: &str) -> T {
+    let text = client.get(server.url("/metrics")).send().expect("metrics").text().expect("text");
+    text.lines()
+        .find_map(|l| l.strip_prefix(line_start).and_then(|v| v.trim().parse().ok()))
+        .unwrap_or_else(|| panic!("{line_start} in /metrics"))
+}
+
+fn rss_report(name: &str, value: f64) {
+    eprintln!("SCENE_BUDGET {name} = {value:.1} MiB");
+}
+
+/// Resident memory may rise this far above the server's with one scene loaded (after the first query) while
+/// queries keep reloading: the allocator's fragmentation, which reaches its level (20-26 MiB over, measured on the
+/// demo, whose loaded model takes about 8.5 MiB) within the first 20 reloads and stays there. Without
+/// `malloc_trim` resident memory grew about 0.8 MiB per reload instead.
+const MARGIN_MIB: f64 = 32.0;
+/// The last 100 queries may not raise the peak more than this above the peak of the first 100: no memory is
+/// kept per reload.
+const PLATEAU_MIB: f64 = 8.0;
+
+#[test]
+fn with_room_for_one_scene_alternating_queries_all_succeed_and_memory_stays_bounded() {
+    let scenes = two_scenes();
+    let server =
+        ServerProcess::start(scenes.path(), &[("ASCORE_MAX_LOADED_SCENES", "1"), ("ASCORE_WORKERS", "1")]);
+    let client = client();
+    let loaded = |id: &str| (id.to_owned(), "loaded".to_owned(), true);
+    let on_store = |id: &str| (id.to_owned(), "on_store".to_owned(), false);
+    // At start the first scene in id order fits; the other waits on the store.
+    assert_eq!(states(&client, &server), [loaded(SCENES[0]), on_store(SCENES[1])]);
+    let frames = [60, 260, 460, 660, 860];
+    let rounds: u64 = 100; // 200 queries, each after the first a reload
+    let (mut warm, mut peak, mut settled) = (0.0, 0.0_f64, 0.0_f64);
+    for round in 0..rounds {
+        for (k, id) in SCENES.iter().enumerate() {
+            let answer = localize(&client, &server, id, frames[(round as usize + k) % frames.len()]);
+            assert_eq!(answer["scene"], *id);
+            if round % 10 == 0 {
+                let other = SCENES[1 - k];
+                let expected =
+                    if k == 0 { [loaded(id), on_store(other)] } else { [on_store(other), loaded(id)] };
+                assert_eq!(states(&client, &server), expected);
+            }
+        }
+        let rss = server.rss_mib();
+        if round % 10 == 0 {
+            eprintln!("SCENE_BUDGET rss_after_round_{round} = {rss:.1} MiB");
+        }
+        if round == 0 {
+            warm = rss;
+        }
+        if round == 50 {
+            settled = peak;
+        }
+        peak = peak.max(rss);
+    }
+    let after = server.rss_mib();
+    rss_report("rss_after_first_2_loads", warm);
+    rss_report("rss_peak_over_200_queries", peak);
+    rss_report("rss_peak_over_the_first_100_queries", settled);
+    rss_report("rss_after_200_queries", after);
+    // Every query after the first loaded its scene and evicted the other.
+    let loads = 2 * rounds - 1;
+    assert_eq!(metric::<u64>(&client, &server, "ascore_scene_evictions_total "), loads);
+    let b = "ascore_scene_load_seconds_count{scene=\"kitchen-b\"} ";
+    assert_eq!(metric::<u64>(&client, &server, b), rounds);
+    let b_sum: f64 = metric(&client, &server, "ascore_scene_load_seconds_sum{scene=\"kitchen-b\"} ");
+    eprintln!("SCENE_BUDGET mean_reload_ms = {:.1} (this test's build)", b_sum / rounds as f64 * 1e3);
+    assert_eq!(metric::<u64>(&client, &server, "ascore_scenes_loaded "), 1);
+    assert_eq!(metric::<u64>(&client, &server, "ascore_scenes_registered "), 2);
+    assert!(peak - warm < MARGIN_MIB, "RSS rose from {warm:.1} to {peak:.1} MiB over 200 queries");
+    assert!(peak - settled < PLATEAU_MIB, "RSS kept rising: {settled:.1} MiB by query 100, {peak:.1} by 200");
+}
+
+#[test]
+fn a_byte_budget_counts_file_sizes_and_an_upload_evicts_the_least_recently_used() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::write(dir.path().join("kitchen-a.onnx"), demo_model()).expect("scene file");
+    let budget = (demo_model().len() + 1000).to_string();
+    let server = ServerProcess::start(dir.path(), &[("ASCORE_MAX_LOADED_BYTES", budget.as_str())]);
+    let client = client();
+    let put = client
+        .put(server.url("/v1/scenes/kitchen-b"))
+        .bearer_auth(ADMIN_TOKEN)
+        .body(demo_model())
+        .send()
+        .expect("upload");
+    assert_eq!(put.status().as_u16(), 201);
+    let body: Value = put.json().expect("json");
+    assert_eq!(body["state"], "loaded");
+    let expect = |a: &str, b: &str| {
+        let got: Vec<String> = states(&client, &server).into_iter().map(|(_, state, _)| state).collect();
+        assert_eq!(got, [a, b]);
+    };
+    expect("on_store", "loaded");
+    localize(&client, &server, "kitchen-a", 60);
+    expect("loaded", "on_store");
+    // Deleting the loaded scene leaves the other where it is; its next query loads it.
+    let delete =
+        client.delete(server.url("/v1/scenes/kitchen-a")).bearer_auth(ADMIN_TOKEN).send().expect("delete");
+    assert_eq!(delete.status().as_u16(), 204);
+    assert_eq!(states(&client, &server), [("kitchen-b".to_owned(), "on_store".to_owned(), false)]);
+    localize(&client, &server, "kitchen-b", 260);
+    assert_eq!(states(&client, &server), [("kitchen-b".to_owned(), "loaded".to_owned(), true)]);
+}
+
+#[test]
+fn deleting_scenes_frees_their_memory() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ids: Vec<String> = (0..6).map(|i| format!("kitchen-{i}")).collect();
+    for id in &ids {
+        std::fs::write(dir.path().join(format!("{id}.onnx")), demo_model()).expect("scene file");
+    }
+    let server = ServerProcess::start(dir.path(), &[("ASCORE_WORKERS", "1")]);
+    let client = client();
+    for id in &ids {
+        localize(&client, &server, id, 60);
+    }
+    let loaded = server.rss_mib();
+    for id in &ids[1..] {
+        let delete = client.delete(server.url(&format!("/v1/scenes/{id}"))).bearer_auth(ADMIN_TOKEN).send();
+        assert_eq!(delete.expect("delete").status().as_u16(), 204);
+    }
+    localize(&client, &server, &ids[0], 260);
+    let after = server.rss_mib();
+    rss_report("rss_6_scenes_loaded", loaded);
+    rss_report("rss_after_deleting_5", after);
+    let per_scene = (loaded - after) / 5.0;
+    rss_report("rss_freed_per_deleted_scene", per_scene);
+    assert!(per_scene > 0.5 * demo_model().len() as f64 / 1048576.0, "{loaded:.1} -> {after:.1} MiB");
+}
