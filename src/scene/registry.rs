@@ -164,11 +164,6 @@ impl LoadBudget {
     fn fits(&self, scenes: usize, bytes: u64) -> bool {
         self.max_scenes.is_none_or(|n| scenes <= n) && self.max_bytes.is_none_or(|n| bytes <= n)
     }
-
-    /// Whether any bound is set.
-    pub fn is_bounded(&self) -> bool {
-        self.max_scenes.is_some() || self.max_bytes.is_some()
-    }
 }
 
 /// What a query's load of an unloaded scene did (for its metrics and log).
@@ -265,11 +260,6 @@ impl SceneRegistry {
         &self.store
     }
 
-    /// The memory budget.
-    pub fn budget(&self) -> LoadBudget {
-        self.budget
-    }
-
     fn backend_name(&self) -> &'static str {
         match self.backend.kind {
             BackendKind::Tract => "tract",
@@ -331,8 +321,8 @@ impl SceneRegistry {
             return Ok((scene, None)); // another query loaded it while this one waited
         }
         let started = Instant::now();
-        // Room first, so that resident memory stays within the budget while the model is built (a query's load
-        // fails only on a file that the store held valid, and then nothing was lost but a reload).
+        // Room first, so that resident memory stays within the budget while the model is built. Should the build
+        // fail, the scenes evicted for it reload on their next queries; nothing else is lost.
         let mut evicted = {
             let mut slots = self.slots.write().map_err(poisoned)?;
             let size = slots.get(id).ok_or_else(|| Error::SceneNotFound(id.to_string()))?.info.size_bytes;
@@ -513,7 +503,6 @@ mod tests {
         assert_eq!(states(&registry), ["on_store"]);
         let (_dir, unbounded) = registry_of(&["a", "b", "c"], LoadBudget::default());
         assert_eq!(states(&unbounded), ["loaded", "loaded", "loaded"]);
-        assert!(!LoadBudget::default().is_bounded());
     }
 
     #[test]

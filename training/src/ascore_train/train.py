@@ -327,10 +327,10 @@ def config_summary(config: dict) -> dict:
     if "augment_probability" not in config:
         summary["augment_probability"] = 1.0 if config.get("augment") else 0.0
     summary.update({k: config[k] for k in OPTIONAL_SUMMARY_KEYS if config.get(k) is not None})
-    if summary.get("unwarped_tail") == 0:
-        del summary["unwarped_tail"]
-    if config.get("unwarped_tail"):
+    if summary.get("unwarped_tail"):
         summary["tail_lr"] = config["tail_lr"]
+    else:
+        summary.pop("unwarped_tail", None)
     return summary
 
 
@@ -411,7 +411,7 @@ def optimisation_loop(
     or None). Returns the run's summary."""
     device, autocast_dtype = precision
     lr_of = lr_for(config)
-    budget_s = config.minutes * 60.0 if getattr(config, "minutes", None) else None
+    budget_s = config.minutes * 60.0 if config.minutes else None
     out_dir = Path(config.out_dir)
     ckpt_file = checkpoint_path(out_dir)
     log_file = (out_dir / "train_log.jsonl").open("a" if payload is not None else "w")  # a fresh run starts anew
