@@ -328,9 +328,11 @@ impl SceneRegistry {
             let size = slots.get(id).ok_or_else(|| Error::SceneNotFound(id.to_string()))?.info.size_bytes;
             self.evict_to_fit(&mut slots, id, 1, size)
         };
-        let bytes = self.store.read(id)?;
-        let scene = Arc::new(Scene::from_onnx_bytes(id.clone(), &bytes, &self.backend)?);
-        {
+        // The file can be replaced (and the upload's model evicted) between reading and installing it: then the
+        // entry holds the new file's facts, and the load starts again from the new file.
+        for _ in 0..3 {
+            let bytes = self.store.read(id)?;
+            let scene = Arc::new(Scene::from_onnx_bytes(id.clone(), &bytes, &self.backend)?);
             let _write = self.writes.lock().map_err(poisoned)?;
             let mut slots = self.slots.write().map_err(poisoned)?;
             let slot = slots.get_mut(id).ok_or_else(|| Error::SceneNotFound(id.to_string()))?;
@@ -338,15 +340,15 @@ impl SceneRegistry {
                 return Ok((current.clone(), None)); // replaced by an upload meanwhile, which loaded it
             }
             if slot.info.sha256 != scene.info.sha256 {
-                // Replaced while this file was read: the entry is the new file's and the store holds it.
-                return Err(Error::Internal(format!("scene {id} was replaced while it loaded; retry")));
+                continue;
             }
             slot.model = Some(scene.clone());
             slot.last_used.store(self.tick(), Ordering::Relaxed);
             // An upload may have loaded another scene meanwhile.
             evicted.extend(self.evict_to_fit(&mut slots, id, 0, 0));
+            return Ok((scene, Some(LoadReport { duration: started.elapsed(), evicted })));
         }
-        Ok((scene, Some(LoadReport { duration: started.elapsed(), evicted })))
+        Err(Error::Internal(format!("scene {id} was replaced three times while it loaded")))
     }
 
     fn loaded_model(&self, id: &SceneId) -> Result<Option<Arc<Scene>>, Error> {

@@ -111,17 +111,29 @@ def test_the_schedule_follows_the_spent_share_of_the_budget():
     assert budget_lr(59.9, 60.0, 1e-3) == pytest.approx(6.25e-5)
 
 
+def test_a_time_budget_ends_the_training_once_spent(samples):
+    encoder = AlikeCells(load_alike(ALIKE / "alike-t.pth"), 64, 96)
+    bank = build_feature_bank(encoder, samples, draws=1, augment=AugmentConfig(), seed=0)
+    head = CellHead(encoder.dim, get_head_preset("mlp"))
+    head.scene_centre_xyz_m.copy_(torch.from_numpy(bank.scene_centre_xyz_m()).float())
+    # One step shows the whole bank (batch = entries), so the one-pass check cannot refuse on a slow machine.
+    result = train_head(head, bank, HeadTrainConfig(seconds=2.0, batch_size=bank.entries, lr=1e-3))
+    assert result.iterations >= 1 and result.seconds >= 2.0
+
+
 def test_a_trained_head_fits_its_bank_and_the_net_runs_the_encoder_inside(samples):
     encoder = AlikeCells(load_alike(ALIKE / "alike-t.pth"), 64, 96)
     bank = build_feature_bank(encoder, samples, draws=1, augment=AugmentConfig(), seed=0)
     head = CellHead(encoder.dim, get_head_preset("mlp"))
     head.scene_centre_xyz_m.copy_(torch.from_numpy(bank.scene_centre_xyz_m()).float())
     start = head.forward_cells(bank.features_enc.transpose(1, 2).float()).detach()
-    result = train_head(head, bank, HeadTrainConfig(seconds=8.0, batch_size=3, lr=1e-3))
+    # A step count, not a time budget: how far a budget gets depends on the machine and what else runs on it (this
+    # asserted 10 steps in 8 s and failed beside another job's threads).
+    result = train_head(head, bank, HeadTrainConfig(seconds=None, iterations=60, batch_size=3, lr=1e-3))
     error = lambda pred: torch.linalg.vector_norm(pred - bank.coords_e3n, dim=1)[bank.valid_en].median()  # noqa: E731
     with torch.no_grad():
         fitted = head.forward_cells(bank.features_enc.transpose(1, 2).float())
-    assert result.iterations > 10 and result.seconds >= 8.0
+    assert result.iterations == 60
     assert error(fitted) < 0.5 * error(start)
     net = FrozenEncoderNet(encoder, head).eval()
     with torch.no_grad():
