@@ -178,6 +178,8 @@ pub struct SceneStatus {
     pub id: String,
     /// `dense` or `sparse`.
     pub mode: String,
+    /// `loaded` or `on_store` (the memory budget: its next query loads it).
+    pub state: String,
     /// Network input width in pixels.
     pub input_width: usize,
     /// Network input height in pixels.
@@ -234,7 +236,8 @@ fn plan_of(contract: &Contract) -> (PlanView, &'static str) {
 
 impl RecentAnswers {
     /// The page's data for one scene.
-    pub fn scene_status(&self, id: &str, contract: &Contract) -> SceneStatus {
+    /// `state` is the scene's `loaded` or `on_store`.
+    pub fn scene_status(&self, id: &str, state: &str, contract: &Contract) -> SceneStatus {
         let (localized, not_localized, errors, ring) = self.snapshot(id);
         let (plan, source) = plan_of(contract);
         let recent: Vec<RecentAnswer> = ring
@@ -263,6 +266,7 @@ impl RecentAnswers {
         SceneStatus {
             id: id.to_owned(),
             mode: contract.mode.clone(),
+            state: state.to_owned(),
             input_width: contract.input.width,
             input_height: contract.input.height,
             accuracy: contract.raw.get("accuracy").filter(|a| !a.is_null()).cloned(),

@@ -146,6 +146,14 @@ fn a_byte_budget_counts_file_sizes_and_an_upload_evicts_the_least_recently_used(
         assert_eq!(got, [a, b]);
     };
     expect("on_store", "loaded");
+    let status: Value = client.get(server.url("/v1/status")).send().expect("status").json().expect("json");
+    let shown: Vec<&str> = status["scenes"]
+        .as_array()
+        .expect("scenes")
+        .iter()
+        .map(|s| s["state"].as_str().expect("state"))
+        .collect();
+    assert_eq!(shown, ["on_store", "loaded"], "the status page shows the same states");
     localize(&client, &server, "kitchen-a", 60);
     expect("loaded", "on_store");
     // Deleting the loaded scene leaves the other where it is; its next query loads it.

@@ -90,7 +90,7 @@ impl Service {
             .registry
             .list()?
             .iter()
-            .map(|scene| self.recent.scene_status(scene.id.as_str(), &scene.contract))
+            .map(|scene| self.recent.scene_status(scene.id.as_str(), scene.state.label(), &scene.contract))
             .collect();
         Ok(StatusReport {
             version: env!("CARGO_PKG_VERSION").into(),

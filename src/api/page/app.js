@@ -64,7 +64,7 @@ function renderTable(report, rates) {
       "tr",
       { "data-scene": scene.id },
       el("td", { "data-field": "id" }, scene.id),
-      el("td", {}, scene.mode),
+      el("td", { "data-field": "mode" }, scene.state === "on_store" ? scene.mode + " (on store)" : scene.mode),
       el("td", {}, scene.input_width + " x " + scene.input_height),
       el("td", { class: "accuracy", "data-field": "accuracy" }, accuracyText(scene.accuracy)),
       el("td", { class: "num", "data-field": "answered" }, String(answered)),
