@@ -201,7 +201,7 @@ fn serve(config_file: Option<PathBuf>, flags: RawConfig) -> Result<(), crate::Er
     let file = config_file.as_deref().map(RawConfig::from_file).transpose()?.unwrap_or_default();
     let env = RawConfig::from_env(|key| std::env::var(key).ok())?;
     let config = ServeConfig::from_raw(file.overridden_by(env).overridden_by(flags))?;
-    let (listen, grpc_listen) = (config.listen, config.grpc_listen);
+    let (listen, grpc_listen, poll) = (config.listen, config.grpc_listen, config.store_poll_interval);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -214,6 +214,9 @@ fn serve(config_file: Option<PathBuf>, flags: RawConfig) -> Result<(), crate::Er
             tokio::net::TcpListener::bind(address).await.map_err(|e| crate::Error::io(address.to_string(), e))
         };
         let listener = bind(listen).await?;
+        if let Some(interval) = poll {
+            tokio::spawn(state.service.clone().poll_store(interval));
+        }
         // One signal stops both transports; each drains its own calls within drain_timeout_ms.
         let (stop, stopped) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {

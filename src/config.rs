@@ -102,6 +102,9 @@ pub struct RawConfig {
     pub max_loaded_scenes: Option<usize>,
     /// Sum of the loaded scenes' file sizes in bytes (default: no bound; 0: no bound); as `max_loaded_scenes`.
     pub max_loaded_bytes: Option<u64>,
+    /// How often to look for scene files written or removed by another server sharing the scenes folder, in
+    /// milliseconds (default 0: never; at least 100 otherwise).
+    pub store_poll_interval_ms: Option<u64>,
 }
 
 impl RawConfig {
@@ -162,6 +165,7 @@ impl RawConfig {
             recent_answers: parsed(&get, "ASCORE_RECENT_ANSWERS")?,
             max_loaded_scenes: parsed(&get, "ASCORE_MAX_LOADED_SCENES")?,
             max_loaded_bytes: parsed(&get, "ASCORE_MAX_LOADED_BYTES")?,
+            store_poll_interval_ms: parsed(&get, "ASCORE_STORE_POLL_INTERVAL_MS")?,
         })
     }
 
@@ -205,6 +209,7 @@ impl RawConfig {
             recent_answers: over.recent_answers.or(self.recent_answers),
             max_loaded_scenes: over.max_loaded_scenes.or(self.max_loaded_scenes),
             max_loaded_bytes: over.max_loaded_bytes.or(self.max_loaded_bytes),
+            store_poll_interval_ms: over.store_poll_interval_ms.or(self.store_poll_interval_ms),
         }
     }
 }
@@ -257,6 +262,8 @@ pub struct ServeConfig {
     pub recent_answers: usize,
     /// What may be loaded at once (`max_loaded_scenes`, `max_loaded_bytes`).
     pub scene_budget: LoadBudget,
+    /// How often the scenes folder is compared with the registry (`store_poll_interval_ms`); `None`: never.
+    pub store_poll_interval: Option<Duration>,
 }
 
 /// Bounds that keep slow, stalled or greedy clients from holding the server (issue 18). Defaults in
@@ -309,6 +316,9 @@ pub const DEFAULT_MIN_CONFIDENCE: f64 = 0.04;
 /// Answers the status page keeps per scene: enough for stable percentiles (the p99 of 100 is the second
 /// slowest), few enough that the view from above shows recent traffic rather than a day's.
 pub const DEFAULT_RECENT_ANSWERS: usize = 100;
+
+/// The shortest `store_poll_interval_ms` other than 0 (off).
+pub const MIN_STORE_POLL_INTERVAL_MS: u64 = 100;
 
 fn token(value: Option<String>, name: &str) -> Result<Option<String>, Error> {
     match value {
@@ -397,6 +407,13 @@ impl ServeConfig {
         if grpc_listen.is_some_and(|grpc| grpc == listen && grpc.port() != 0) {
             return Err(Error::Config(format!(
                 "grpc_listen and listen are both {listen}: give gRPC its own port"
+            )));
+        }
+        // A URL is not a folder name: without this check `s3://bucket` would quietly become a local folder `s3:`.
+        if let Some(url) = raw.scenes.as_ref().and_then(|s| s.to_str()).filter(|s| s.contains("://")) {
+            return Err(Error::Config(format!(
+                "scenes {url:?} is a URL; scenes are served from a folder (a local path, or a shared volume with \
+                 store_poll_interval_ms): object storage is not supported yet"
             )));
         }
         Ok(Self {
@@ -488,6 +505,17 @@ impl ServeConfig {
                 max_scenes: raw.max_loaded_scenes.filter(|&n| n > 0),
                 max_bytes: raw.max_loaded_bytes.filter(|&n| n > 0),
             },
+            store_poll_interval: match raw.store_poll_interval_ms.unwrap_or(0) {
+                0 => None,
+                // Each poll lists the folder and stats every file: on a network volume, more often than ten
+                // times a second is load without benefit.
+                ms if ms < MIN_STORE_POLL_INTERVAL_MS => {
+                    return Err(Error::Config(format!(
+                        "store_poll_interval_ms must be 0 (off) or at least {MIN_STORE_POLL_INTERVAL_MS}, got {ms}"
+                    )));
+                }
+                ms => Some(Duration::from_millis(ms)),
+            },
         })
     }
 }
@@ -536,6 +564,8 @@ mod tests {
             RawConfig { ransac_threshold_px: Some(f64::NAN), ..RawConfig::default() },
             RawConfig { inference_backend: Some("onnx".into()), ..RawConfig::default() },
             RawConfig { inference_device: Some("gpu".into()), ..RawConfig::default() },
+            RawConfig { store_poll_interval_ms: Some(10), ..RawConfig::default() },
+            RawConfig { scenes: Some("s3://bucket/scenes".into()), ..RawConfig::default() },
             RawConfig { min_confidence: Some(1.0), ..RawConfig::default() },
             RawConfig { max_image_aspect_ratio: Some(0.5), ..RawConfig::default() },
             RawConfig { body_timeout_ms: Some(0), ..RawConfig::default() },

@@ -45,7 +45,9 @@ pub struct Metrics {
     pub errors_total: IntCounterVec,
     /// `ascore_grpc_errors_total{code}`: gRPC calls ended with an error status, by stable code.
     pub grpc_errors_total: IntCounterVec,
-    /// `ascore_scene_operations_total{operation, outcome}`; operation `register`, `replace`, `delete`.
+    /// `ascore_scene_operations_total{operation, outcome}`; operation `register`, `replace`, `delete`, and
+    /// `sync_register`, `sync_replace`, `sync_delete` for changes another server made to a shared folder (`sync`,
+    /// `error`: the folder could not be read).
     pub scene_operations_total: IntCounterVec,
     /// `ascore_scenes_loaded`: scenes whose model is in memory.
     pub scenes_loaded: IntGauge,

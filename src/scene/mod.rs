@@ -12,5 +12,7 @@ mod registry;
 mod store;
 
 pub use id::SceneId;
-pub use registry::{LoadBudget, LoadReport, Scene, SceneEntry, SceneInfo, SceneRegistry, SceneState};
-pub use store::SceneStore;
+pub use registry::{
+    LoadBudget, LoadReport, Scene, SceneEntry, SceneInfo, SceneRegistry, SceneState, SyncReport,
+};
+pub use store::{FileStamp, SceneStore};

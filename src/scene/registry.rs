@@ -10,6 +10,10 @@
 //! worker), and the least recently used loaded scenes are evicted to make room. An evicted scene keeps its entry
 //! (contract and file facts) and reloads on its next query; its memory is freed when the last query holding it
 //! finishes.
+//!
+//! A store shared with other servers (issue 15): [`SceneRegistry::sync`] compares the store's file stamps with the
+//! registered ones and adds, replaces or drops what another server wrote or removed, building each new model off
+//! the lock as an upload does, so queries in flight finish on the model they started with.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -18,6 +22,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use sha2::{Digest, Sha256};
 
+use super::store::FileStamp;
 use super::{SceneId, SceneStore};
 use crate::Error;
 use crate::model::{BackendKind, BackendOptions, Contract, SceneModel, read_onnx};
@@ -175,6 +180,30 @@ pub struct LoadReport {
     pub evicted: Vec<SceneId>,
 }
 
+/// What one [`SceneRegistry::sync`] changed.
+#[derive(Debug, Default)]
+pub struct SyncReport {
+    /// Scenes whose files appeared.
+    pub added: Vec<SceneId>,
+    /// Scenes whose files were replaced with other bytes.
+    pub replaced: Vec<SceneId>,
+    /// Scenes whose files were removed.
+    pub removed: Vec<SceneId>,
+    /// Files that appeared or changed but do not load: left out (a replaced scene's previous model stays
+    /// served) and not tried again until the file changes.
+    pub rejected: Vec<(SceneId, Error)>,
+}
+
+impl SyncReport {
+    /// Whether nothing changed.
+    pub fn is_empty(&self) -> bool {
+        self.added.is_empty()
+            && self.replaced.is_empty()
+            && self.removed.is_empty()
+            && self.rejected.is_empty()
+    }
+}
+
 #[derive(Debug)]
 struct Slot {
     info: SceneInfo,
@@ -182,6 +211,8 @@ struct Slot {
     model: Option<Arc<Scene>>,
     /// The registry's clock at the last query (or load): the eviction order.
     last_used: AtomicU64,
+    /// The store's stamp of the file this slot was read from (`None`: unknown, so the next sync rereads it).
+    stamp: Option<FileStamp>,
 }
 
 /// The registered scenes and their store.
@@ -196,6 +227,8 @@ pub struct SceneRegistry {
     writes: Mutex<()>,
     /// Serialises loads on query, so that concurrent queries of an unloaded scene load it once.
     loads: Mutex<()>,
+    /// Stamps of files that sync found not to load, so that they are not read again until they change.
+    rejected: Mutex<BTreeMap<SceneId, FileStamp>>,
 }
 
 fn poisoned<T>(_: T) -> Error {
@@ -215,6 +248,7 @@ impl SceneRegistry {
         let mut failures = Vec::new();
         let (mut loaded, mut loaded_bytes) = (0, 0);
         for id in store.list()? {
+            let stamp = store.stamp(&id).ok().flatten();
             let bytes = match store.read(&id) {
                 Ok(bytes) => bytes,
                 Err(error) => {
@@ -229,16 +263,11 @@ impl SceneRegistry {
                     Slot::loaded(Arc::new(scene), 0)
                 })
             } else {
-                read_onnx(&bytes).map(|(_, contract)| Slot {
-                    info: SceneInfo::of(&bytes),
-                    contract: Arc::new(contract),
-                    model: None,
-                    last_used: AtomicU64::new(0),
-                })
+                Slot::on_store(&bytes)
             };
             match slot {
                 Ok(slot) => {
-                    slots.insert(id, slot);
+                    slots.insert(id, Slot { stamp, ..slot });
                 }
                 Err(error) => failures.push((id, error)),
             }
@@ -251,6 +280,7 @@ impl SceneRegistry {
             clock: AtomicU64::new(1),
             writes: Mutex::new(()),
             loads: Mutex::new(()),
+            rejected: Mutex::new(BTreeMap::new()),
         };
         Ok((registry, failures))
     }
@@ -398,8 +428,9 @@ impl SceneRegistry {
         let entry = {
             let _write = self.writes.lock().map_err(poisoned)?;
             self.store.write(&id, bytes)?;
+            let stamp = self.store.stamp(&id)?;
             let mut slots = self.slots.write().map_err(poisoned)?;
-            let slot = Slot::loaded(scene, self.tick());
+            let slot = Slot { stamp, ..Slot::loaded(scene, self.tick()) };
             let replaced = slots.insert(id.clone(), slot).is_some();
             self.evict_to_fit(&mut slots, &id, 0, 0);
             (self.entry_of(&id, &slots[&id]), replaced)
@@ -419,6 +450,90 @@ impl SceneRegistry {
         }
         Ok(())
     }
+
+    /// Brings the registry in line with the store: files that appeared are registered (loaded while the budget
+    /// allows), files replaced with other bytes are rebuilt and swapped in, and scenes whose files are gone are
+    /// dropped (blocking: run it on a worker). Models are built with no lock held; a file that changes again
+    /// meanwhile is left for the next sync. An error is the store's (the directory cannot be listed); a file that
+    /// does not load is a [`SyncReport::rejected`] entry.
+    pub fn sync(&self) -> Result<SyncReport, Error> {
+        let on_store = self.store.stamps()?;
+        let known: BTreeMap<SceneId, (Option<FileStamp>, String)> = self
+            .slots
+            .read()
+            .map_err(poisoned)?
+            .iter()
+            .map(|(id, slot)| (id.clone(), (slot.stamp, slot.info.sha256.clone())))
+            .collect();
+        let mut report = SyncReport::default();
+        for id in known.keys().filter(|id| !on_store.contains_key(*id)) {
+            let _write = self.writes.lock().map_err(poisoned)?;
+            if self.store.stamp(id)?.is_none() && self.slots.write().map_err(poisoned)?.remove(id).is_some() {
+                report.removed.push(id.clone());
+            }
+        }
+        for (id, stamp) in &on_store {
+            let previous = known.get(id);
+            if previous.is_some_and(|(known, _)| *known == Some(*stamp))
+                || self.rejected.lock().map_err(poisoned)?.get(id) == Some(stamp)
+            {
+                continue;
+            }
+            let Ok(bytes) = self.store.read(id) else {
+                continue; // removed since the listing: the next sync drops it
+            };
+            // Equal bytes under a new stamp (a copy of the same file): only the stamp changes.
+            let same_bytes = previous.is_some_and(|(_, sha)| *sha == SceneInfo::of(&bytes).sha256);
+            let slot = if same_bytes {
+                None
+            } else {
+                match self.build_slot(id, &bytes) {
+                    Ok(slot) => Some(slot),
+                    Err(error) => {
+                        self.rejected.lock().map_err(poisoned)?.insert(id.clone(), *stamp);
+                        report.rejected.push((id.clone(), error));
+                        continue;
+                    }
+                }
+            };
+            let _write = self.writes.lock().map_err(poisoned)?;
+            if self.store.stamp(id)? != Some(*stamp) {
+                continue; // written again while this one was built: the next sync takes the newer file
+            }
+            self.rejected.lock().map_err(poisoned)?.remove(id);
+            let mut slots = self.slots.write().map_err(poisoned)?;
+            match slot {
+                None => {
+                    if let Some(current) = slots.get_mut(id) {
+                        current.stamp = Some(*stamp);
+                    }
+                }
+                Some(slot) => {
+                    let replaced = slots.insert(id.clone(), Slot { stamp: Some(*stamp), ..slot }).is_some();
+                    self.evict_to_fit(&mut slots, id, 0, 0);
+                    if replaced { &mut report.replaced } else { &mut report.added }.push(id.clone());
+                }
+            }
+        }
+        Ok(report)
+    }
+
+    /// A slot for a file that sync found: loaded when the scene is loaded now or the budget has room for it,
+    /// else its contract only.
+    fn build_slot(&self, id: &SceneId, bytes: &[u8]) -> Result<Slot, Error> {
+        let load = {
+            let slots = self.slots.read().map_err(poisoned)?;
+            let loaded = slots.values().filter(|s| s.model.is_some());
+            let (count, total) = loaded.fold((0, 0), |(n, b), s| (n + 1, b + s.info.size_bytes));
+            slots.get(id).is_some_and(|slot| slot.model.is_some())
+                || self.budget.fits(count + 1, total + bytes.len() as u64)
+        };
+        if load {
+            Ok(Slot::loaded(Arc::new(Scene::from_onnx_bytes(id.clone(), bytes, &self.backend)?), self.tick()))
+        } else {
+            Slot::on_store(bytes)
+        }
+    }
 }
 
 impl Slot {
@@ -428,7 +543,20 @@ impl Slot {
             contract: Arc::new(scene.model.contract.clone()),
             model: Some(scene),
             last_used: AtomicU64::new(clock),
+            stamp: None,
         }
+    }
+
+    /// Its contract and file facts only: the next query loads it.
+    fn on_store(bytes: &[u8]) -> Result<Self, Error> {
+        let (_, contract) = read_onnx(bytes)?;
+        Ok(Self {
+            info: SceneInfo::of(bytes),
+            contract: Arc::new(contract),
+            model: None,
+            last_used: AtomicU64::new(0),
+            stamp: None,
+        })
     }
 }
 
@@ -505,6 +633,67 @@ mod tests {
         assert_eq!(states(&registry), ["on_store"]);
         let (_dir, unbounded) = registry_of(&["a", "b", "c"], LoadBudget::default());
         assert_eq!(states(&unbounded), ["loaded", "loaded", "loaded"]);
+    }
+
+    fn sparse_bytes() -> Vec<u8> {
+        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/models/redkitchen-sparse.onnx"))
+            .expect("sparse demo")
+    }
+
+    fn ids(scenes: &[SceneId]) -> Vec<&str> {
+        scenes.iter().map(SceneId::as_str).collect()
+    }
+
+    #[test]
+    fn sync_applies_another_servers_register_replace_and_delete_and_never_its_own() {
+        let (dir, one) = registry_of(&[], LoadBudget::default());
+        let two_store = SceneStore::open(dir.path()).expect("store");
+        let (two, _) =
+            SceneRegistry::open(two_store, BackendOptions::default(), LoadBudget::default()).expect("open");
+        assert!(one.sync().expect("sync").is_empty() && two.sync().expect("sync").is_empty());
+
+        let (entry, _) = one.register(id("k"), &demo_bytes()).expect("register");
+        assert!(one.sync().expect("own write").is_empty(), "a server's own upload is not read back");
+        let report = two.sync().expect("sync");
+        assert_eq!(ids(&report.added), ["k"]);
+        assert_eq!(two.entry(&id("k")).expect("entry").info.sha256, entry.info.sha256);
+        assert!(two.sync().expect("again").is_empty());
+
+        // A query in flight on the old model finishes on it.
+        let (in_flight, _) = two.model(&id("k")).expect("model");
+        let (replaced, _) = one.register(id("k"), &sparse_bytes()).expect("replace");
+        let report = two.sync().expect("sync");
+        assert_eq!(ids(&report.replaced), ["k"]);
+        let (current, _) = two.model(&id("k")).expect("model");
+        assert_eq!(current.info.sha256, replaced.info.sha256);
+        assert_eq!(in_flight.info.sha256, entry.info.sha256);
+
+        one.remove(&id("k")).expect("remove");
+        assert_eq!(ids(&two.sync().expect("sync").removed), ["k"]);
+        assert!(matches!(two.entry(&id("k")), Err(Error::SceneNotFound(_))));
+    }
+
+    #[test]
+    fn a_file_that_does_not_load_is_rejected_once_and_the_previous_model_stays_served() {
+        let (dir, registry) = registry_of(&["k"], LoadBudget::default());
+        let served = registry.entry(&id("k")).expect("entry").info.sha256;
+        let other = SceneStore::open(dir.path()).expect("store");
+        other.write(&id("k"), b"not an onnx file").expect("write");
+        let report = registry.sync().expect("sync");
+        assert_eq!(report.rejected.len(), 1);
+        assert!(report.replaced.is_empty());
+        assert_eq!(registry.model(&id("k")).expect("still served").0.info.sha256, served);
+        assert!(registry.sync().expect("again").is_empty(), "not read again until it changes");
+        other.write(&id("k"), &sparse_bytes()).expect("write");
+        assert_eq!(ids(&registry.sync().expect("sync").replaced), ["k"]);
+    }
+
+    #[test]
+    fn a_scene_another_server_adds_beyond_the_budget_waits_on_the_store() {
+        let (dir, registry) = registry_of(&["a"], LoadBudget { max_scenes: Some(1), max_bytes: None });
+        SceneStore::open(dir.path()).expect("store").write(&id("b"), &demo_bytes()).expect("write");
+        assert_eq!(ids(&registry.sync().expect("sync").added), ["b"]);
+        assert_eq!(states(&registry), ["loaded", "on_store"]);
     }
 
     #[test]

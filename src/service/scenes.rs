@@ -1,5 +1,5 @@
-//! Scene operations: list, show, register or replace, delete, and the status page's data, with their metrics
-//! and logs. Registration builds and warms the model on the compute pool, off any lock (`SceneRegistry`).
+//! Scene operations: list, show, register or replace, delete, the sync with a folder other servers share, and the
+//! status page's data, with their metrics and logs. Registration builds and warms the model on the compute pool, off any lock (`SceneRegistry`).
 
 use tokio::sync::OwnedSemaphorePermit;
 
@@ -81,6 +81,62 @@ impl Service {
         self.metrics.scene_operations_total.with_label_values(&["delete", "ok"]).inc();
         tracing::info!(scene = %id, "scene deleted");
         Ok(())
+    }
+
+    /// Compares the scenes folder with the registry every `interval` and applies what another server sharing
+    /// the folder changed ([`SceneRegistry::sync`](crate::scene::SceneRegistry::sync)); runs until the process
+    /// ends. A folder that cannot be read is logged and tried again at the next tick, with the registered scenes
+    /// still served.
+    pub async fn poll_store(self, interval: std::time::Duration) {
+        let mut ticker = tokio::time::interval(interval);
+        ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        ticker.tick().await; // the first tick is at once, and the store was just read by `open`
+        loop {
+            ticker.tick().await;
+            if self.is_draining() {
+                return;
+            }
+            let registry = self.registry.clone();
+            match tokio::task::spawn_blocking(move || registry.sync()).await {
+                Ok(Ok(report)) => self.record_sync(report),
+                Ok(Err(error)) => {
+                    self.metrics.scene_operations_total.with_label_values(&["sync", "error"]).inc();
+                    tracing::warn!(code = error.code(), %error, "scenes folder not read; serving what is registered");
+                }
+                Err(error) => tracing::error!(%error, "scene sync panicked"),
+            }
+        }
+    }
+
+    /// The metrics, status records and logs of one sync's changes.
+    fn record_sync(&self, report: crate::scene::SyncReport) {
+        if report.is_empty() {
+            return;
+        }
+        let count = |operation: &str, outcome: &str| {
+            self.metrics.scene_operations_total.with_label_values(&[operation, outcome]).inc();
+        };
+        for id in &report.added {
+            count("sync_register", "ok");
+            tracing::info!(scene = %id, "scene registered by another server");
+        }
+        for id in &report.replaced {
+            count("sync_replace", "ok");
+            // Positions in the old map mean nothing in the new one.
+            self.recent.forget(id.as_str());
+            tracing::info!(scene = %id, "scene replaced by another server");
+        }
+        for id in &report.removed {
+            count("sync_delete", "ok");
+            self.metrics.forget_scene(id.as_str());
+            self.recent.forget(id.as_str());
+            tracing::info!(scene = %id, "scene deleted by another server");
+        }
+        for (id, error) in &report.rejected {
+            count("sync_register", "error");
+            tracing::error!(scene = %id, code = error.code(), %error, "scene file in the folder does not load; not served");
+        }
+        self.metrics.set_scene_counts(self.registry.len(), self.registry.loaded());
     }
 
     /// The status page's data.
