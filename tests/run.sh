@@ -91,17 +91,30 @@ command -v prometheus >/dev/null || missing="$missing prometheus"
 command -v chromium >/dev/null || missing="$missing chromium"
 command -v buildah >/dev/null || missing="$missing buildah"
 command -v debootstrap >/dev/null || missing="$missing debootstrap"
+command -v node >/dev/null || missing="$missing nodejs"
+command -v npm >/dev/null || missing="$missing npm"
 if [ -n "$missing" ]; then
   sudo_="$( [ "$(id -u)" = 0 ] || echo sudo )"
   $sudo_ apt-get -qq update
   # shellcheck disable=SC2086 # the package names are meant to split
   DEBIAN_FRONTEND=noninteractive $sudo_ apt-get -qq install -y --no-install-recommends $missing >/dev/null
 fi
-# Playwright drives chromium; grpcio and its tools are the gRPC client that is not ours (stubs generated from proto/).
+# Playwright drives chromium; grpcio and its tools are the gRPC client that is not ours (stubs generated from proto/);
+# kubernetes-validate holds the Kubernetes schemas.
 if ! "$venv/bin/python" -c "import playwright.sync_api, grpc_tools, grpc_health, grpc_reflection, grpc_status" \
-    2>/dev/null; then
+    2>/dev/null || ! "$venv/bin/pip" show kubernetes-validate 2>/dev/null | grep -qx "Version: 1.37.0"; then
   "$venv/bin/pip" install --quiet "playwright==1.66.0" "grpcio==1.86.1" "grpcio-tools==1.86.0" \
-    "grpcio-health-checking==1.86.0" "grpcio-reflection==1.85.5" "grpcio-status==1.86.0"
+    "grpcio-health-checking==1.86.0" "grpcio-reflection==1.85.5" "grpcio-status==1.86.0" \
+    "kubernetes-validate==1.37.0"
+fi
+# prometheus-operator's ServiceMonitor schema (npm, the versions of tests/npm/package-lock.json), kept outside the
+# clone and reinstalled when the lock file changes.
+npm_dir="$HOME/.cache/ascore/npm"
+node_modules="$npm_dir/node_modules"
+if [ ! -d "$node_modules" ] || ! cmp -s tests/npm/package-lock.json "$npm_dir/package-lock.json"; then
+  mkdir -p "$npm_dir"
+  cp tests/npm/package.json tests/npm/package-lock.json "$npm_dir/"
+  npm ci --silent --no-audit --no-fund --prefix "$npm_dir"
 fi
 
 echo "== gRPC from grpcio, a client that is not ours (issue 13)"
@@ -114,6 +127,9 @@ echo "== the Grafana dashboard against a real Prometheus (issue 14)"
 echo "== the built-in status page in headless Chromium (issue 14); screenshot in target/ascore-test-artifacts"
 "$venv/bin/python" tests/browser_check.py --ascore "$CARGO_TARGET_DIR/release/ascore" \
   --chromium "$(command -v chromium)" --out "$CARGO_TARGET_DIR/ascore-test-artifacts"
+
+echo "== the Kubernetes manifests: schemas, consistency, and the container's settings run (issue 15)"
+"$venv/bin/python" tests/kubernetes_check.py --ascore "$CARGO_TARGET_DIR/release/ascore" --node-modules "$node_modules"
 
 echo "== the container image: Dockerfile drift, then built with buildah and run (issue 19)"
 # Root for buildah's chroot isolation and the network namespace the image runs in; the base image and the image
