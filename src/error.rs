@@ -121,6 +121,10 @@ pub enum Error {
         /// The configured limit in milliseconds.
         timeout_ms: u64,
     },
+    /// The scenes store could not be read while a query needed a scene from it (a shared volume unmounted or
+    /// unreachable): the query may succeed once the store is back.
+    #[error("the scenes store is unavailable: {0}")]
+    StoreUnavailable(String),
     /// The model runtime failed on a valid input (a bug or a resource problem, not the client's fault).
     #[error("inference failed: {0}")]
     Inference(String),
@@ -160,6 +164,7 @@ impl Error {
             Error::ManagementDisabled => "management_disabled",
             Error::Overloaded { .. } => "overloaded",
             Error::Timeout { .. } => "timeout",
+            Error::StoreUnavailable(_) => "store_unavailable",
             Error::Inference(_) => "inference_failed",
             Error::Internal(_) => "internal",
         }
@@ -189,6 +194,7 @@ mod tests {
             Error::format("a.json", "bad"),
             Error::SceneNotFound("kitchen".into()),
             Error::ImageTooLarge { width: 20000, height: 20000, max_pixels: 1 << 26 },
+            Error::StoreUnavailable("scenes: input/output error".into()),
         ];
         let codes: Vec<&str> = errors.iter().map(Error::code).collect();
         assert_eq!(
@@ -199,7 +205,8 @@ mod tests {
                 "io_error",
                 "invalid_file_format",
                 "scene_not_found",
-                "image_too_large"
+                "image_too_large",
+                "store_unavailable"
             ]
         );
         assert!(errors[2].to_string().starts_with("a.json: "));

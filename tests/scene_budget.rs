@@ -1,7 +1,8 @@
 //! Issue 15's memory budget, black box: a real server on loopback with `max_loaded_scenes` 1 and two scenes.
 //! Queries alternating between them all succeed (each loads its scene and evicts the other), the listing shows
 //! which is loaded, the metrics count loads and evictions, and resident memory stays within one scene's
-//! footprint of where it was after the first loads (an evicted model is freed); deleting scenes frees theirs.
+//! footprint of where it was after the first loads (an evicted model is freed); deleting scenes frees theirs. A
+//! scene file that cannot be read when a query loads it is a 503 `store_unavailable`.
 
 use std::time::Duration;
 
@@ -189,4 +190,31 @@ fn deleting_scenes_frees_their_memory() {
     let per_scene = (loaded - after) / 5.0;
     rss_report("rss_freed_per_deleted_scene", per_scene);
     assert!(per_scene > 0.5 * demo_model().len() as f64 / 1048576.0, "{loaded:.1} -> {after:.1} MiB");
+}
+
+#[test]
+fn a_scene_file_that_cannot_be_read_when_a_query_loads_it_is_a_503_store_unavailable_not_a_500() {
+    let dir = two_scenes();
+    let server = ServerProcess::start(dir.path(), &[("ASCORE_MAX_LOADED_SCENES", "1")]);
+    let client = client();
+    // kitchen-a is loaded at start and kitchen-b waits on the store. Its file then cannot be read (a directory in
+    // its place: to a read, what a failing shared volume looks like).
+    let file = dir.path().join("kitchen-b.onnx");
+    std::fs::remove_file(&file).expect("remove");
+    std::fs::create_dir(&file).expect("a directory in its place");
+    let response = client
+        .post(server.url("/v1/scenes/kitchen-b/localize"))
+        .multipart(kinect_form(frame_jpeg(60)))
+        .send()
+        .expect("localize");
+    let status = response.status().as_u16();
+    let content_type = response.headers()["content-type"].to_str().expect("ascii").to_owned();
+    let body: Value = response.json().expect("json");
+    assert_eq!((status, body["code"].as_str()), (503, Some("store_unavailable")), "{body}");
+    assert_eq!(content_type, "application/problem+json");
+    // The loaded scene is still served, and once the file is back the next query loads it.
+    localize(&client, &server, "kitchen-a", 60);
+    std::fs::remove_dir(&file).expect("remove the directory");
+    std::fs::write(&file, demo_model()).expect("the file back");
+    localize(&client, &server, "kitchen-b", 60);
 }

@@ -198,7 +198,7 @@ async fn read_query(state: &AppState, headers: &HeaderMap, request: Request) -> 
         (status = 413, description = "Body over the limit", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
         (status = 422, description = "Image over the pixel limit", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
         (status = 429, description = "Too many requests in flight from this client address; see Retry-After", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
-        (status = 503, description = "Overloaded or timed out; see Retry-After", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
+        (status = 503, description = "Overloaded or timed out (see Retry-After), or the scenes store could not be read (store_unavailable)", body = super::problem::ProblemDetails, content_type = "application/problem+json"),
     ),
     security((), ("bearer" = [])),
 )]

@@ -52,7 +52,9 @@ pub fn status(error: &Error) -> StatusCode {
         | Error::ImageShape { .. }
         | Error::InvalidModel(_)
         | Error::InvalidContract(_) => StatusCode::UNPROCESSABLE_ENTITY,
-        Error::Overloaded { .. } | Error::Timeout { .. } => StatusCode::SERVICE_UNAVAILABLE,
+        Error::Overloaded { .. } | Error::Timeout { .. } | Error::StoreUnavailable(_) => {
+            StatusCode::SERVICE_UNAVAILABLE
+        }
         Error::Io { .. }
         | Error::Format { .. }
         | Error::Config(_)

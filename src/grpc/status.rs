@@ -34,6 +34,7 @@ pub fn code(error: &Error) -> Code {
             Code::ResourceExhausted
         }
         Error::BodyTimeout { .. } | Error::Timeout { .. } => Code::DeadlineExceeded,
+        Error::StoreUnavailable(_) => Code::Unavailable,
         Error::Io { .. }
         | Error::Format { .. }
         | Error::Config(_)
@@ -76,5 +77,6 @@ mod tests {
         assert_eq!(details.retry_info().and_then(|r| r.retry_delay), Some(Duration::from_secs(2)));
         assert_eq!(sent.metadata().get(CODE_METADATA).and_then(|v| v.to_str().ok()), Some("overloaded"));
         assert_eq!(status(Error::SceneNotFound("x".into())).code(), Code::NotFound);
+        assert_eq!(status(Error::StoreUnavailable("x".into())).code(), Code::Unavailable);
     }
 }

@@ -361,7 +361,13 @@ impl SceneRegistry {
         // The file can be replaced (and the upload's model evicted) between reading and installing it: then the
         // entry holds the new file's facts, and the load starts again from the new file.
         for _ in 0..3 {
-            let bytes = self.store.read(id)?;
+            let bytes = self.store.read(id).map_err(|error| match error {
+                // Deleted from a shared folder by another server since this one last looked.
+                Error::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
+                    Error::SceneNotFound(id.to_string())
+                }
+                other => Error::StoreUnavailable(other.to_string()),
+            })?;
             let scene = Arc::new(Scene::from_onnx_bytes(id.clone(), &bytes, &self.backend)?);
             let _write = self.writes.lock().map_err(poisoned)?;
             let mut slots = self.slots.write().map_err(poisoned)?;

@@ -1,5 +1,6 @@
 //! Scene operations: list, show, register or replace, delete, the sync with a folder other servers share, and the
-//! status page's data, with their metrics and logs. Registration builds and warms the model on the compute pool, off any lock (`SceneRegistry`).
+//! status page's data, with their metrics and logs. Registration builds and warms the model on the compute pool,
+//! off any lock (`SceneRegistry`).
 
 use tokio::sync::OwnedSemaphorePermit;
 
