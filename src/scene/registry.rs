@@ -231,6 +231,12 @@ pub struct SceneRegistry {
     rejected: Mutex<BTreeMap<SceneId, FileStamp>>,
 }
 
+/// How many scenes are loaded and the sum of their file sizes: what [`LoadBudget`] bounds.
+fn loaded_totals(slots: &BTreeMap<SceneId, Slot>) -> (usize, u64) {
+    let loaded = slots.values().filter(|s| s.model.is_some());
+    loaded.fold((0, 0), |(n, b), s| (n + 1, b + s.info.size_bytes))
+}
+
 fn poisoned<T>(_: T) -> Error {
     Error::Internal("scene registry lock poisoned by a panic".into())
 }
@@ -309,6 +315,15 @@ impl SceneRegistry {
             backend: slot.model.as_ref().map_or(self.backend_name(), |scene| scene.model.backend_name()),
             state: if slot.model.is_some() { SceneState::Loaded } else { SceneState::OnStore },
             loaded_at: slot.model.as_ref().map(|scene| scene.loaded_at),
+        }
+    }
+
+    /// `scene_not_found` unless `id` is registered (loaded or not; loads nothing).
+    pub fn require(&self, id: &SceneId) -> Result<(), Error> {
+        if self.slots.read().map_err(poisoned)?.contains_key(id) {
+            Ok(())
+        } else {
+            Err(Error::SceneNotFound(id.to_string()))
         }
     }
 
@@ -407,8 +422,7 @@ impl SceneRegistry {
     ) -> Vec<SceneId> {
         let mut evicted = Vec::new();
         loop {
-            let loaded = slots.values().filter(|s| s.model.is_some());
-            let (count, bytes) = loaded.fold((0, 0), |(n, b), s| (n + 1, b + s.info.size_bytes));
+            let (count, bytes) = loaded_totals(slots);
             if self.budget.fits(count + extra_scenes, bytes + extra_bytes) {
                 return evicted;
             }
@@ -431,29 +445,22 @@ impl SceneRegistry {
     /// one. On error nothing changes.
     pub fn register(&self, id: SceneId, bytes: &[u8]) -> Result<(SceneEntry, bool), Error> {
         let scene = Arc::new(Scene::from_onnx_bytes(id.clone(), bytes, &self.backend)?);
-        let entry = {
-            let _write = self.writes.lock().map_err(poisoned)?;
-            self.store.write(&id, bytes)?;
-            let stamp = self.store.stamp(&id)?;
-            let mut slots = self.slots.write().map_err(poisoned)?;
-            let slot = Slot { stamp, ..Slot::loaded(scene, self.tick()) };
-            let replaced = slots.insert(id.clone(), slot).is_some();
-            self.evict_to_fit(&mut slots, &id, 0, 0);
-            (self.entry_of(&id, &slots[&id]), replaced)
-        };
-        Ok(entry)
+        let _write = self.writes.lock().map_err(poisoned)?;
+        self.store.write(&id, bytes)?;
+        let stamp = self.store.stamp(&id)?;
+        let mut slots = self.slots.write().map_err(poisoned)?;
+        let slot = Slot { stamp, ..Slot::loaded(scene, self.tick()) };
+        let replaced = slots.insert(id.clone(), slot).is_some();
+        self.evict_to_fit(&mut slots, &id, 0, 0);
+        Ok((self.entry_of(&id, &slots[&id]), replaced))
     }
 
     /// Removes a scene from the registry and the directory.
     pub fn remove(&self, id: &SceneId) -> Result<(), Error> {
-        {
-            let _write = self.writes.lock().map_err(poisoned)?;
-            if !self.slots.read().map_err(poisoned)?.contains_key(id) {
-                return Err(Error::SceneNotFound(id.to_string()));
-            }
-            self.store.remove(id)?;
-            self.slots.write().map_err(poisoned)?.remove(id);
-        }
+        let _write = self.writes.lock().map_err(poisoned)?;
+        self.require(id)?;
+        self.store.remove(id)?;
+        self.slots.write().map_err(poisoned)?.remove(id);
         Ok(())
     }
 
@@ -529,8 +536,7 @@ impl SceneRegistry {
     fn build_slot(&self, id: &SceneId, bytes: &[u8]) -> Result<Slot, Error> {
         let load = {
             let slots = self.slots.read().map_err(poisoned)?;
-            let loaded = slots.values().filter(|s| s.model.is_some());
-            let (count, total) = loaded.fold((0, 0), |(n, b), s| (n + 1, b + s.info.size_bytes));
+            let (count, total) = loaded_totals(&slots);
             slots.get(id).is_some_and(|slot| slot.model.is_some())
                 || self.budget.fits(count + 1, total + bytes.len() as u64)
         };

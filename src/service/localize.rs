@@ -58,7 +58,7 @@ impl Service {
     ) -> Result<LocalizeTarget, Error> {
         self.authorize(Scope::Query, token)?;
         let id = SceneId::parse(scene)?;
-        self.registry.entry(&id)?;
+        self.registry.require(&id)?;
         Ok(LocalizeTarget { id, options: options()?, transport })
     }
 
