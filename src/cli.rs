@@ -217,6 +217,8 @@ fn serve(config_file: Option<PathBuf>, flags: RawConfig) -> Result<(), crate::Er
         if let Some(interval) = poll {
             tokio::spawn(state.service.clone().poll_store(interval));
         }
+        // Capture jobs run until the process ends (a job in progress at shutdown is found by the next start).
+        tokio::spawn(state.service.clone().run_jobs());
         // One signal stops both transports; each drains its own calls within drain_timeout_ms.
         let (stop, stopped) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {

@@ -105,6 +105,30 @@ pub struct RawConfig {
     /// How often to look for scene files written or removed by another server sharing the scenes folder, in
     /// milliseconds (default 0: never; at least 100 otherwise).
     pub store_poll_interval_ms: Option<u64>,
+    /// Folder of the capture jobs' state and work folders (default: `ascore/jobs` in the user's data directory).
+    pub jobs_dir: Option<PathBuf>,
+    /// The trainer command the jobs run, as words (`/venv/bin/ascore-train`, or `python3 -m ascore_train.cli`);
+    /// default: none, and capture uploads are refused (`captures_disabled`).
+    pub jobs_trainer: Option<String>,
+    /// The frozen encoder's weights the jobs map with (an ALIKE `.pth` with its LICENSE beside it); required
+    /// with `jobs_trainer`.
+    pub jobs_encoder: Option<PathBuf>,
+    /// Jobs running at once (default 1); the others wait in order.
+    pub jobs_concurrency: Option<usize>,
+    /// Longest run of one job's mapping in seconds (default 3600); a longer one is stopped and fails.
+    pub jobs_time_budget_s: Option<u64>,
+    /// Runs of a job the server interrupted by stopping (default 2: one restart after a crash; 1: none).
+    pub jobs_max_attempts: Option<u32>,
+    /// Share of held-out frames within 10 cm / 5 deg a job's scene needs to be registered, percent (default 50).
+    pub jobs_min_accuracy_pct: Option<f64>,
+    /// Torch threads of a job's mapping (default: the trainer's).
+    pub jobs_threads: Option<usize>,
+    /// Largest capture archive in bytes (default 2 GiB).
+    pub capture_max_bytes: Option<u64>,
+    /// Most bytes a capture archive may expand to (default 4 GiB); extraction stops at the limit.
+    pub capture_max_expanded_bytes: Option<u64>,
+    /// Most entries (files and folders) in a capture archive (default 20 000).
+    pub capture_max_entries: Option<usize>,
 }
 
 impl RawConfig {
@@ -166,6 +190,17 @@ impl RawConfig {
             max_loaded_scenes: parsed(&get, "ASCORE_MAX_LOADED_SCENES")?,
             max_loaded_bytes: parsed(&get, "ASCORE_MAX_LOADED_BYTES")?,
             store_poll_interval_ms: parsed(&get, "ASCORE_STORE_POLL_INTERVAL_MS")?,
+            jobs_dir: get("ASCORE_JOBS_DIR").map(PathBuf::from),
+            jobs_trainer: get("ASCORE_JOBS_TRAINER"),
+            jobs_encoder: get("ASCORE_JOBS_ENCODER").map(PathBuf::from),
+            jobs_concurrency: parsed(&get, "ASCORE_JOBS_CONCURRENCY")?,
+            jobs_time_budget_s: parsed(&get, "ASCORE_JOBS_TIME_BUDGET_S")?,
+            jobs_max_attempts: parsed(&get, "ASCORE_JOBS_MAX_ATTEMPTS")?,
+            jobs_min_accuracy_pct: parsed(&get, "ASCORE_JOBS_MIN_ACCURACY_PCT")?,
+            jobs_threads: parsed(&get, "ASCORE_JOBS_THREADS")?,
+            capture_max_bytes: parsed(&get, "ASCORE_CAPTURE_MAX_BYTES")?,
+            capture_max_expanded_bytes: parsed(&get, "ASCORE_CAPTURE_MAX_EXPANDED_BYTES")?,
+            capture_max_entries: parsed(&get, "ASCORE_CAPTURE_MAX_ENTRIES")?,
         })
     }
 
@@ -210,6 +245,17 @@ impl RawConfig {
             max_loaded_scenes: over.max_loaded_scenes.or(self.max_loaded_scenes),
             max_loaded_bytes: over.max_loaded_bytes.or(self.max_loaded_bytes),
             store_poll_interval_ms: over.store_poll_interval_ms.or(self.store_poll_interval_ms),
+            jobs_dir: over.jobs_dir.or(self.jobs_dir),
+            jobs_trainer: over.jobs_trainer.or(self.jobs_trainer),
+            jobs_encoder: over.jobs_encoder.or(self.jobs_encoder),
+            jobs_concurrency: over.jobs_concurrency.or(self.jobs_concurrency),
+            jobs_time_budget_s: over.jobs_time_budget_s.or(self.jobs_time_budget_s),
+            jobs_max_attempts: over.jobs_max_attempts.or(self.jobs_max_attempts),
+            jobs_min_accuracy_pct: over.jobs_min_accuracy_pct.or(self.jobs_min_accuracy_pct),
+            jobs_threads: over.jobs_threads.or(self.jobs_threads),
+            capture_max_bytes: over.capture_max_bytes.or(self.capture_max_bytes),
+            capture_max_expanded_bytes: over.capture_max_expanded_bytes.or(self.capture_max_expanded_bytes),
+            capture_max_entries: over.capture_max_entries.or(self.capture_max_entries),
         }
     }
 }
@@ -264,6 +310,31 @@ pub struct ServeConfig {
     pub scene_budget: LoadBudget,
     /// How often the scenes folder is compared with the registry (`store_poll_interval_ms`); `None`: never.
     pub store_poll_interval: Option<Duration>,
+    /// Capture uploads and their mapping jobs (issue 17).
+    pub jobs: JobsConfig,
+}
+
+/// Capture jobs: where they live, what they run and the bounds on what they accept (`jobs_*`, `capture_*`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobsConfig {
+    /// The jobs folder; `None`: `ascore/jobs` in the user's data directory, found when the service opens.
+    pub dir: Option<PathBuf>,
+    /// The trainer command as words; `None` refuses capture uploads.
+    pub trainer: Option<Vec<String>>,
+    /// The frozen encoder file the mapping uses (set whenever `trainer` is).
+    pub encoder: Option<PathBuf>,
+    /// Jobs running at once (1).
+    pub concurrency: usize,
+    /// Longest mapping run (3600 s).
+    pub time_budget: Duration,
+    /// Runs of a job across server restarts (2).
+    pub max_attempts: u32,
+    /// Default minimum share of held-out frames within 10 cm / 5 deg, percent (50).
+    pub min_accuracy_pct: f64,
+    /// Torch threads of a mapping run; `None`: the trainer's default.
+    pub threads: Option<usize>,
+    /// What a capture archive may hold.
+    pub limits: crate::jobs::CaptureLimits,
 }
 
 /// Bounds that keep slow, stalled or greedy clients from holding the server (issue 18). Defaults in
@@ -348,9 +419,55 @@ fn positive<T: PartialOrd + Default + std::fmt::Display>(value: T, name: &str) -
     }
 }
 
+/// The jobs' settings of a merged raw configuration; `max_image_pixels` also bounds every image of a capture.
+fn jobs_config(raw: &RawConfig, max_image_pixels: u64) -> Result<JobsConfig, Error> {
+    let trainer = raw
+        .jobs_trainer
+        .as_ref()
+        .map(|words| words.split_whitespace().map(str::to_owned).collect::<Vec<_>>())
+        .filter(|words| !words.is_empty());
+    if trainer.is_some() && raw.jobs_encoder.is_none() {
+        return Err(Error::Config(
+            "jobs_trainer is set but jobs_encoder is not: capture jobs map with a frozen encoder (an ALIKE .pth \
+             file with its LICENSE beside it); set jobs_encoder (ASCORE_JOBS_ENCODER)"
+                .into(),
+        ));
+    }
+    let min_accuracy_pct = raw.jobs_min_accuracy_pct.unwrap_or(50.0);
+    if !(0.0..=100.0).contains(&min_accuracy_pct) {
+        return Err(Error::Config(format!(
+            "jobs_min_accuracy_pct must be in [0, 100], got {min_accuracy_pct}"
+        )));
+    }
+    Ok(JobsConfig {
+        dir: raw.jobs_dir.clone(),
+        trainer,
+        encoder: raw.jobs_encoder.clone(),
+        concurrency: positive(raw.jobs_concurrency.unwrap_or(1), "jobs_concurrency")?,
+        time_budget: Duration::from_secs(positive(
+            raw.jobs_time_budget_s.unwrap_or(3600),
+            "jobs_time_budget_s",
+        )?),
+        max_attempts: positive(raw.jobs_max_attempts.unwrap_or(2), "jobs_max_attempts")?,
+        min_accuracy_pct,
+        threads: raw.jobs_threads.map(|n| positive(n, "jobs_threads")).transpose()?,
+        limits: crate::jobs::CaptureLimits {
+            max_archive_bytes: positive(raw.capture_max_bytes.unwrap_or(2 << 30), "capture_max_bytes")?,
+            max_expanded_bytes: positive(
+                raw.capture_max_expanded_bytes.unwrap_or(4 << 30),
+                "capture_max_expanded_bytes",
+            )?,
+            max_entries: positive(raw.capture_max_entries.unwrap_or(20_000), "capture_max_entries")?,
+            max_image_pixels,
+        },
+    })
+}
+
 impl ServeConfig {
     /// Validates a merged raw configuration, filling defaults.
     pub fn from_raw(raw: RawConfig) -> Result<Self, Error> {
+        let max_image_pixels = positive(raw.max_image_pixels.unwrap_or(40_000_000), "max_image_pixels")?;
+        let jobs = jobs_config(&raw, max_image_pixels)?;
         let listen_text = raw.listen.unwrap_or_else(|| "127.0.0.1:8080".into());
         let listen = listen_text
             .parse()
@@ -457,10 +574,7 @@ impl ServeConfig {
             )?),
             retry_after_s: raw.retry_after_s.unwrap_or(1),
             pipeline: PipelineConfig {
-                decode: DecodeLimits {
-                    max_pixels: positive(raw.max_image_pixels.unwrap_or(40_000_000), "max_image_pixels")?,
-                    max_aspect_ratio,
-                },
+                decode: DecodeLimits { max_pixels: max_image_pixels, max_aspect_ratio },
                 solver,
                 confidence,
                 min_confidence,
@@ -516,6 +630,7 @@ impl ServeConfig {
                 }
                 ms => Some(Duration::from_millis(ms)),
             },
+            jobs,
         })
     }
 }

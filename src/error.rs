@@ -125,6 +125,25 @@ pub enum Error {
     /// unreachable): the query may succeed once the store is back.
     #[error("the scenes store is unavailable: {0}")]
     StoreUnavailable(String),
+    /// An uploaded capture archive is refused (issue 17): an entry outside the capture folder, a link, more
+    /// entries or expanded bytes than allowed, an image over the pixel limit, a truncated archive, or a layout,
+    /// pose or intrinsics the trainer's check rejects.
+    #[error("invalid capture: {0}")]
+    InvalidCapture(String),
+    /// The server runs no mapping jobs: no trainer is configured (`jobs_trainer`).
+    #[error("capture uploads are disabled: no trainer is configured (set jobs_trainer, ASCORE_JOBS_TRAINER)")]
+    CapturesDisabled,
+    /// No job has this id.
+    #[error("job {0:?} does not exist")]
+    JobNotFound(String),
+    /// The job has already ended, so it cannot be cancelled.
+    #[error("job {id:?} has already ended ({state})")]
+    JobEnded {
+        /// The job.
+        id: String,
+        /// Its final state.
+        state: &'static str,
+    },
     /// The model runtime failed on a valid input (a bug or a resource problem, not the client's fault).
     #[error("inference failed: {0}")]
     Inference(String),
@@ -165,6 +184,10 @@ impl Error {
             Error::Overloaded { .. } => "overloaded",
             Error::Timeout { .. } => "timeout",
             Error::StoreUnavailable(_) => "store_unavailable",
+            Error::InvalidCapture(_) => "invalid_capture",
+            Error::CapturesDisabled => "captures_disabled",
+            Error::JobNotFound(_) => "job_not_found",
+            Error::JobEnded { .. } => "job_ended",
             Error::Inference(_) => "inference_failed",
             Error::Internal(_) => "internal",
         }

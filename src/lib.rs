@@ -17,6 +17,7 @@ mod error;
 pub mod eval;
 pub mod geometry;
 pub mod grpc;
+pub mod jobs;
 pub mod localize;
 pub mod metrics;
 pub mod model;

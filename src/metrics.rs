@@ -64,7 +64,20 @@ pub struct Metrics {
     pub queue_depth: IntGauge,
     /// `ascore_http_request_duration_seconds`: all requests, end to end inside the server.
     pub request_seconds: Histogram,
+    /// `ascore_jobs{state}`: capture jobs now `queued`, `running` or `validating` ([`JOB_ACTIVE_STATES`]).
+    pub jobs: prometheus::IntGaugeVec,
+    /// `ascore_jobs_total{outcome}`: capture uploads refused (`rejected`) and jobs ended `done`, `failed` or
+    /// `cancelled`.
+    pub jobs_total: IntCounterVec,
+    /// `ascore_job_duration_seconds{outcome}`: from a job's acceptance to its end, by outcome.
+    pub job_seconds: HistogramVec,
 }
+
+/// The states a job counts in `ascore_jobs` (the others are final).
+pub const JOB_ACTIVE_STATES: [&str; 3] = ["queued", "running", "validating"];
+
+/// The `outcome` label of `ascore_jobs_total` and `ascore_job_duration_seconds` (the latter without `rejected`).
+pub const JOB_OUTCOMES: [&str; 4] = ["done", "failed", "cancelled", "rejected"];
 
 fn registered<T: prometheus::core::Collector + Clone + 'static>(registry: &Registry, metric: T) -> T {
     registry
@@ -195,10 +208,50 @@ impl Metrics {
                         "HTTP request duration inside the server.",
                     ))?,
                 ),
+                jobs: registered(
+                    &registry,
+                    prometheus::IntGaugeVec::new(
+                        Opts::new("ascore_jobs", "Capture jobs by state (queued, running, validating)."),
+                        &["state"],
+                    )?,
+                ),
+                jobs_total: registered(
+                    &registry,
+                    IntCounterVec::new(
+                        Opts::new(
+                            "ascore_jobs_total",
+                            "Capture uploads rejected and jobs ended, by outcome.",
+                        ),
+                        &["outcome"],
+                    )?,
+                ),
+                job_seconds: registered(
+                    &registry,
+                    HistogramVec::new(
+                        HistogramOpts::new(
+                            "ascore_job_duration_seconds",
+                            "Capture jobs from acceptance to their end, by outcome.",
+                        )
+                        .buckets(vec![10.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0, 7200.0]),
+                        &["outcome"],
+                    )?,
+                ),
                 registry: registry.clone(),
             })
         };
-        build().unwrap_or_else(|e| unreachable!("metric definitions are valid: {e}"))
+        let metrics = build().unwrap_or_else(|e| unreachable!("metric definitions are valid: {e}"));
+        // Every job series exists from the start at 0, with or without a trainer: a dashboard panel and an alert
+        // read "no jobs" rather than "no data".
+        for state in JOB_ACTIVE_STATES {
+            metrics.jobs.with_label_values(&[state]).set(0);
+        }
+        for outcome in JOB_OUTCOMES {
+            metrics.jobs_total.with_label_values(&[outcome]).inc_by(0);
+        }
+        for outcome in &JOB_OUTCOMES[..3] {
+            let _ = metrics.job_seconds.with_label_values(&[outcome]);
+        }
+        metrics
     }
 
     /// Records a localize answer that came by `transport` (one of [`TRANSPORTS`]).

@@ -47,6 +47,9 @@ echo "== ruff"
 echo "== pytest (training)"
 "$venv/bin/python" -m pytest -q training/tests
 
+# The trainer the capture-job tests run as the server's jobs_trainer (tests/capture_jobs.rs, issue 17).
+export ASCORE_TRAINER="$venv/bin/ascore-train"
+
 echo "== encoder scenes for the Rust tests (ascore-train map: lookup, issue 22; regression, issue 12)"
 # Built from the shared frames and encoder on every run (about three minutes): the encoder's weights are not
 # committed, so neither is a scene that embeds them. tests/encoder_scenes.rs reads these files.

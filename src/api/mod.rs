@@ -1,11 +1,12 @@
 //! The HTTP transport, and the only code that knows axum: the router ([`app`]), the HTTP state around the
 //! [`Service`], the bearer token's extraction (its check is the service's), body limits, the per-client bound and
-//! metrics middleware, the status page, and the connection loop with its bounded drain ([`serve`], `transport`).
+//! metrics middleware, the status page, capture jobs (`jobs`), and the connection loop with its bounded drain ([`serve`], `transport`).
 //!
 //! Handlers stay thin: extract (headers, path, query, the body's wire format), call one [`Service`] method, map
 //! the result. Errors leave through [`problem::Problem`] as RFC 9457 problem+json.
 
 mod health;
+mod jobs;
 mod localize;
 pub mod openapi;
 mod page;
@@ -151,6 +152,10 @@ pub fn app(state: AppState) -> Router {
                 .delete(scenes::remove)
                 .layer(DefaultBodyLimit::max(model_limit)),
         )
+        .route("/v1/scenes/{scene}/captures", post(jobs::submit))
+        .route("/v1/jobs", get(jobs::list))
+        .route("/v1/jobs/{job}", get(jobs::show).delete(jobs::cancel))
+        .route("/v1/jobs/{job}/events", get(jobs::events))
         .route("/v1/status", get(page::status))
         .route("/", get(page::index))
         .route("/ui/{asset}", get(page::asset))

@@ -28,6 +28,11 @@ impl Modify for BearerAuth {
         super::scenes::show,
         super::scenes::register,
         super::scenes::remove,
+        super::jobs::submit,
+        super::jobs::list,
+        super::jobs::show,
+        super::jobs::cancel,
+        super::jobs::events,
         super::health::healthz,
         super::health::readyz,
         super::health::metrics,
@@ -37,6 +42,7 @@ impl Modify for BearerAuth {
     tags(
         (name = "localize", description = "Pose queries"),
         (name = "scenes", description = "Scene management (PUT and DELETE need the admin token)"),
+        (name = "jobs", description = "Capture uploads mapped into scenes as jobs (admin token)"),
         (name = "health", description = "Liveness, readiness, metrics and the status page's data"),
     )
 )]

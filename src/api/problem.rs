@@ -42,7 +42,9 @@ pub fn status(error: &Error) -> StatusCode {
         | Error::InvalidImage(_) => StatusCode::BAD_REQUEST,
         Error::Unauthorized => StatusCode::UNAUTHORIZED,
         Error::ManagementDisabled => StatusCode::FORBIDDEN,
-        Error::SceneNotFound(_) | Error::RouteNotFound(_) => StatusCode::NOT_FOUND,
+        Error::SceneNotFound(_) | Error::RouteNotFound(_) | Error::JobNotFound(_) => StatusCode::NOT_FOUND,
+        Error::JobEnded { .. } => StatusCode::CONFLICT,
+        Error::CapturesDisabled => StatusCode::NOT_IMPLEMENTED,
         Error::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
         Error::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         Error::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
@@ -51,7 +53,8 @@ pub fn status(error: &Error) -> StatusCode {
         Error::ImageTooLarge { .. }
         | Error::ImageShape { .. }
         | Error::InvalidModel(_)
-        | Error::InvalidContract(_) => StatusCode::UNPROCESSABLE_ENTITY,
+        | Error::InvalidContract(_)
+        | Error::InvalidCapture(_) => StatusCode::UNPROCESSABLE_ENTITY,
         Error::Overloaded { .. } | Error::Timeout { .. } | Error::StoreUnavailable(_) => {
             StatusCode::SERVICE_UNAVAILABLE
         }

@@ -25,11 +25,13 @@ pub fn code(error: &Error) -> Code {
         | Error::ImageShape { .. }
         | Error::InvalidModel(_)
         | Error::InvalidContract(_)
+        | Error::InvalidCapture(_)
         | Error::UnsupportedMediaType(_) => Code::InvalidArgument,
         Error::Unauthorized => Code::Unauthenticated,
         Error::ManagementDisabled => Code::PermissionDenied,
-        Error::SceneNotFound(_) | Error::RouteNotFound(_) => Code::NotFound,
-        Error::MethodNotAllowed(_) => Code::Unimplemented,
+        Error::SceneNotFound(_) | Error::RouteNotFound(_) | Error::JobNotFound(_) => Code::NotFound,
+        Error::MethodNotAllowed(_) | Error::CapturesDisabled => Code::Unimplemented,
+        Error::JobEnded { .. } => Code::FailedPrecondition,
         Error::BodyTooLarge { .. } | Error::Overloaded { .. } | Error::TooManyRequests { .. } => {
             Code::ResourceExhausted
         }

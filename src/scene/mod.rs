@@ -12,6 +12,7 @@ mod registry;
 mod store;
 
 pub use id::SceneId;
+pub(crate) use registry::rfc3339;
 pub use registry::{
     LoadBudget, LoadReport, Scene, SceneEntry, SceneInfo, SceneRegistry, SceneState, SyncReport,
 };

@@ -44,7 +44,7 @@ impl SceneInfo {
 }
 
 /// RFC 3339 UTC timestamp with seconds (civil-from-days, Howard Hinnant's algorithm).
-fn rfc3339(time: SystemTime) -> String {
+pub(crate) fn rfc3339(time: SystemTime) -> String {
     let secs = time.duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0) as i64;
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
     let z = days + 719_468;

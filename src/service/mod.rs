@@ -9,6 +9,7 @@
 
 mod auth;
 pub mod input;
+mod jobs;
 mod localize;
 mod scenes;
 
@@ -26,6 +27,7 @@ use crate::scene::{SceneRegistry, SceneStore, bundled};
 use crate::status::RecentAnswers;
 
 pub use auth::{Scope, bearer_token};
+pub use jobs::CaptureRequest;
 pub use localize::{LocalizeTarget, Transport};
 pub use scenes::UploadPlace;
 
@@ -48,6 +50,8 @@ pub struct Service {
     pub started: Instant,
     /// Places for scene uploads being received or built (`max_concurrent_uploads`).
     uploads: Arc<Semaphore>,
+    /// Capture jobs; `None` when no trainer is configured (uploads answer `captures_disabled`).
+    jobs: Option<Arc<crate::jobs::Jobs>>,
 }
 
 impl Service {
@@ -78,6 +82,7 @@ impl Service {
         for (id, error) in failures {
             tracing::error!(scene = %id, code = error.code(), %error, "scene not loaded");
         }
+        let jobs = open_jobs(&config)?;
         let metrics = Metrics::new();
         metrics.set_scene_counts(registry.len(), registry.loaded());
         let compute =
@@ -89,6 +94,7 @@ impl Service {
             recent: Arc::new(RecentAnswers::new(config.recent_answers)),
             started: Instant::now(),
             uploads: Arc::new(Semaphore::new(config.transport.max_concurrent_uploads)),
+            jobs,
             config: Arc::new(config),
             draining: Arc::new(AtomicBool::new(false)),
         })
@@ -103,4 +109,25 @@ impl Service {
     pub fn begin_draining(&self) {
         self.draining.store(true, Ordering::SeqCst);
     }
+}
+
+/// The jobs table when a trainer is configured: its folder (`jobs_dir`, or `ascore/jobs` beside the default
+/// scenes folder in the user's data directory) read back, with the jobs a previous process left running dealt
+/// with ([`crate::jobs::Jobs::open`]).
+fn open_jobs(config: &ServeConfig) -> Result<Option<Arc<crate::jobs::Jobs>>, Error> {
+    let jobs = &config.jobs;
+    let (Some(command), Some(encoder)) = (&jobs.trainer, &jobs.encoder) else { return Ok(None) };
+    if !encoder.is_file() {
+        return Err(Error::Config(format!("jobs_encoder {}: no such file", encoder.display())));
+    }
+    let dir = match &jobs.dir {
+        Some(dir) => dir.clone(),
+        None => bundled::default_scenes_dir(|key| std::env::var_os(key))?.with_file_name("jobs"),
+    };
+    let runner = crate::jobs::LocalTrainer {
+        command: command.clone(),
+        encoder: encoder.clone(),
+        threads: jobs.threads,
+    };
+    Ok(Some(Arc::new(crate::jobs::Jobs::open(dir, Arc::new(runner), jobs.max_attempts)?)))
 }

@@ -41,6 +41,13 @@ impl Service {
         Ok(UploadPlace { _permit: permit })
     }
 
+    /// A place for one registration, waited for (a capture job's scene queues behind uploads being built).
+    pub async fn upload_place_wait(&self) -> UploadPlace {
+        let permit =
+            self.uploads.clone().acquire_owned().await.unwrap_or_else(|_| unreachable!("never closed"));
+        UploadPlace { _permit: permit }
+    }
+
     /// Registers or replaces scene `id` from one ONNX file; true when it replaced one. Queries that started on
     /// the old model finish on it; the status page's record of the old one is dropped.
     pub async fn register(

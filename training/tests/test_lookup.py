@@ -114,7 +114,8 @@ def small_scene(redkitchen, tmp_path_factory):
     out = tmp_path_factory.mktemp("lookup") / "kitchen-lookup.onnx"
     dataset = select_frames(open_dataset(redkitchen), "0-11")
     settings = LookupSettings(height=120, width=160, retrieve_frames=4)
-    contract = map_lookup_scene(dataset, ALIKE / "alike-n.pth", out, settings)
+    contract, report = map_lookup_scene(dataset, ALIKE / "alike-n.pth", out, settings)
+    assert report is None  # holdout "none": every frame maps
     return out, contract
 
 

@@ -1,4 +1,5 @@
-"""The `ascore-train` command: prepare | train | export | evaluate | recover | golden | triangulate | map | annotate.
+"""The `ascore-train` command: prepare | train | export | evaluate | recover | golden | triangulate | map | annotate
+| check.
 
 This module owns argument parsing and the error boundary: an `AscoreError` (bad input) is printed as one line
 "ascore-train: error: ..." on stderr with exit status 2, never as a traceback.
@@ -179,8 +180,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     triangulate.add_argument("--no-depth-check", action="store_true", help="ignore depth maps (RGB only)")
 
-    from .frozen.mapping import RegressionSettings
-    from .lookup.export import LookupSettings
+    check = commands.add_parser(
+        "check",
+        help="check that a capture folder maps: its layout, every frame's pose, intrinsics, image and depth, and "
+        "the split into mapping and held-out frames (what the server runs on a capture upload)",
+    )
+    _add_dataset_args(check, "all")
+    check.add_argument("--method", default="lookup", choices=["regression", "lookup"])
+    check.add_argument("--holdout", default="auto", help="as map's --holdout")
+    check.add_argument("--holdout-gap", type=int, default=20, help="as map's --holdout-gap")
+    check.add_argument("--json", help="write the capture's summary here")
+
+    from .settings import LookupSettings, RegressionSettings
 
     defaults = LookupSettings()
     regression = RegressionSettings()
@@ -209,19 +220,25 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="train exactly this many steps instead of for --minutes: the same scene on any machine (one thread)",
     )
-    group.add_argument(
+    mapping.add_argument(
         "--holdout",
-        default=regression.holdout,
-        help="frames to evaluate on and not map: auto (the last fifth of five equal runs), none, or a frame spec",
+        help="frames to evaluate on and not map: auto (the last fifth of five equal runs), none, or a frame spec "
+        "(default: auto for regression, none for lookup)",
     )
-    group.add_argument(
+    mapping.add_argument(
         "--holdout-gap", type=int, default=regression.holdout_gap, help="mapping frames this near one are dropped"
     )
-    group.add_argument(
+    mapping.add_argument(
         "--min-accuracy",
         type=float,
         default=regression.min_pct_10cm_5deg,
         help="write the file only if this %% of held-out frames are within 10 cm / 5 deg",
+    )
+    mapping.add_argument("--json", help="write the held-out evaluation (per frame and summary) here")
+    mapping.add_argument(
+        "--progress-jsonl",
+        help="append one JSON line per progress step here (stage, done, total; training: iteration, loss_m, eta_s): "
+        "what the server's capture jobs follow",
     )
     group.add_argument("--head", default=regression.head, choices=["mlp", "attention"], help="the trained part")
     group.add_argument("--draws", type=int, default=regression.draws, help="bank entries per frame (1 unwarped)")
@@ -230,7 +247,6 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument("--seed", type=int, default=regression.seed)
     group.add_argument("--device", default=regression.device, choices=["auto", "cpu", "cuda"])
     group.add_argument("--accuracy", help="with --holdout none: an evaluate JSON of the same recipe to record")
-    group.add_argument("--json", help="write the held-out evaluation (per frame and summary) here")
     group = mapping.add_argument_group("lookup")
     group.add_argument(
         "--retrieve-frames", type=int, default=defaults.retrieve_frames, help="mapping frames searched per query"
@@ -303,6 +319,15 @@ def _run(args) -> int:
         return _triangulate(args)
     if args.command == "map":
         return _map(args)
+    if args.command == "check":
+        from .check import check_capture
+
+        summary = check_capture(_open(args), args.method, args.holdout, args.holdout_gap)
+        text = json.dumps(summary, indent=2)
+        if args.json:
+            Path(args.json).write_text(text + "\n")
+        print(text)
+        return 0
     raise AssertionError(args.command)
 
 
@@ -322,6 +347,7 @@ def _map_regression(args) -> int:
     from tqdm import tqdm
 
     from .frozen.mapping import RegressionSettings, map_regression_scene
+    from .progress import ProgressLog
 
     if args.minutes is not None and args.iterations is not None:
         raise AscoreError("--minutes and --iterations are two ways to say how long to train: give one")
@@ -335,12 +361,12 @@ def _map_regression(args) -> int:
         batch_size=args.batch_size,
         lr=args.lr,
         seed=args.seed,
-        holdout=args.holdout,
+        holdout=args.holdout or "auto",
         holdout_gap=args.holdout_gap,
         min_pct_10cm_5deg=args.min_accuracy,
         device=args.device,
     )
-    if args.accuracy and args.holdout != "none":
+    if args.accuracy and settings.holdout != "none":
         raise AscoreError("--accuracy records a development run's accuracy; it goes with --holdout none")
     accuracy = None
     if args.accuracy:
@@ -348,7 +374,10 @@ def _map_regression(args) -> int:
     tty = sys.stderr.isatty()
     state = {"next_line": 0.1, "shown": 0, "bar": None, "frames_bar": None}
 
+    log = ProgressLog(args.progress_jsonl)
+
     def frames_progress(done: int, total: int) -> None:
+        log.write("encode", done, total)
         if tty:
             if state["frames_bar"] is None:
                 state["frames_bar"] = tqdm(total=total, desc="encode", unit="frame")
@@ -362,6 +391,8 @@ def _map_regression(args) -> int:
 
     def train_progress(done: float, total: float, iteration: int, loss_m: float, lr: float) -> None:
         """A bar over the training's seconds or steps on a terminal (tqdm's ETA), else a line every tenth."""
+        eta_s = max(total - done, 0.0) if unit == "s" else None
+        log.write("train", round(done, 1), round(total, 1), iteration=iteration, loss_m=loss_m, eta_s=eta_s)
         if tty:
             if state["bar"] is None:
                 state["bar"] = tqdm(total=round(total), desc="train", unit=unit)
@@ -398,23 +429,27 @@ def _map_regression(args) -> int:
         f"{args.out}: {trained['frames']} frames x {trained['draws']} draws, {trained['iterations']} iterations in "
         f"{trained['mapping_seconds']} s, {size_mb:.1f} MB"
     )
-    accuracy = contract["accuracy"]
-    if accuracy is not None:
-        median = accuracy.get("median_translation_cm")
-        rotation = accuracy.get("median_rotation_deg")
-        median_text = "not localized" if median is None else f"{median:.1f} cm / {rotation:.2f} deg"
-        print(
-            f"held out ({accuracy['frames']} frames, {accuracy['source']}): median {median_text}, "
-            f"{accuracy['pct_5cm_5deg']:.1f} % within 5 cm / 5 deg, "
-            f"{accuracy['pct_10cm_5deg']:.1f} % within 10 cm / 5 deg"
-        )
-    else:
-        print("held out: none (--holdout none without --accuracy): the accuracy of this scene is not known")
+    _print_accuracy(contract["accuracy"])
     return 0
+
+
+def _print_accuracy(accuracy: dict | None) -> None:
+    if accuracy is None:
+        print("held out: none (--holdout none without --accuracy): the accuracy of this scene is not known")
+        return
+    median = accuracy.get("median_translation_cm")
+    rotation = accuracy.get("median_rotation_deg")
+    median_text = "not localized" if median is None else f"{median:.1f} cm / {rotation:.2f} deg"
+    print(
+        f"held out ({accuracy['frames']} frames, {accuracy['source']}): median {median_text}, "
+        f"{accuracy['pct_5cm_5deg']:.1f} % within 5 cm / 5 deg, "
+        f"{accuracy['pct_10cm_5deg']:.1f} % within 10 cm / 5 deg"
+    )
 
 
 def _map_lookup(args) -> int:
     from .lookup.export import LookupSettings, map_lookup_scene
+    from .progress import ProgressLog
     from .progress import progress as show_progress
 
     settings = LookupSettings(
@@ -425,21 +460,30 @@ def _map_lookup(args) -> int:
         cells_per_frame=args.cells_per_frame,
         temperature=args.temperature,
         max_file_mb=args.max_file_mb,
+        holdout=args.holdout or LookupSettings.holdout,
+        holdout_gap=args.holdout_gap,
+        min_pct_10cm_5deg=args.min_accuracy,
     )
     dataset = _open(args)
-    contract = map_lookup_scene(
+    log = ProgressLog(args.progress_jsonl)
+    contract, report = map_lookup_scene(
         dataset,
         args.encoder,
         args.out,
         settings,
-        progress=lambda frames: show_progress(frames, "map"),
+        progress=lambda frames: log.frames(show_progress(frames, "map"), "encode"),
     )
+    if report is not None and args.json:
+        from .evaluate import write_report
+
+        write_report(report, args.json)
     size_mb = Path(args.out).stat().st_size / 1e6
     mapped = contract["map"]
     print(
         f"{args.out}: {mapped['frames']} frames ({len(mapped['frames_skipped'])} skipped without depth), "
         f"{mapped['valid_cells']} map cells, {size_mb:.1f} MB, mapped in {contract['training']['mapping_seconds']} s"
     )
+    _print_accuracy(contract["accuracy"])
     return 0
 
 

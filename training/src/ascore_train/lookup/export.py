@@ -16,7 +16,6 @@ import json
 import os
 import platform
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -25,25 +24,14 @@ from ..contract import CONTRACT_FORMAT, INPUT_NAME, OUTPUT_NAME, mapping_cameras
 from ..data import Dataset
 from ..errors import ExportError
 from ..export import check_parity, dense_io_contract, export_graph, image_tensor
+from ..heldout import gate_on_held_out
+from ..settings import LookupSettings, holdout_split
 from ..targets import prepare_frame
 from .build import MIN_VALID_CELLS, LookupMap, MapError, build_map
 from .encoder import AlikeCells, EncoderError, load_alike
 from .graph import LookupGraph
 
 PARITY_TOLERANCE_M = 1e-3
-
-
-@dataclass
-class LookupSettings:
-    """What `map --method lookup` builds; defaults chosen from the RedKitchen measurements (training/README.md)."""
-
-    height: int = 240
-    width: int = 320
-    retrieve_frames: int = 8  # mapping frames searched per query (global-descriptor TopK)
-    descriptor_dim: int = 64  # PCA dimensions of the map descriptors
-    cells_per_frame: int = 600  # map entries kept per frame, valid cells first (halves the file and the search)
-    temperature: float = 0.02  # softmax temperature on cosine similarity
-    max_file_mb: float = 100.0
 
 
 def encoder_record(path: Path) -> dict:
@@ -114,9 +102,10 @@ def build_lookup_contract(
 
 def map_lookup_scene(
     dataset: Dataset, encoder_path: str | Path, out: str | Path, settings: LookupSettings, progress=None
-) -> dict:
-    """Builds and writes the lookup scene; returns its contract. Raises EncoderError, MapError or ExportError
-    before anything is written."""
+) -> tuple[dict, dict | None]:
+    """Builds and writes the lookup scene from the mapping frames of `settings.holdout`; returns its contract and
+    the held-out evaluate report (None with holdout "none"). Raises EncoderError, MapError, ExportError or (held-out
+    accuracy under the minimum) AscoreError before anything is written."""
     started = time.perf_counter()
     encoder_path, out = Path(encoder_path), Path(out)
     if settings.height % 8 or settings.width % 8 or settings.height <= 0 or settings.width <= 0:
@@ -125,6 +114,8 @@ def map_lookup_scene(
         raise ExportError("retrieve_frames and descriptor_dim must be >= 1 and temperature > 0")
     encoder = AlikeCells(load_alike(encoder_path), settings.height, settings.width)
     record = encoder_record(encoder_path)
+    all_frames = dataset
+    dataset, held = holdout_split(dataset, settings.holdout, settings.holdout_gap)
     # The size limit can be checked before any frame is encoded: every frame holds the same number of cells.
     cells = (settings.height // 8) * (settings.width // 8)
     if settings.cells_per_frame < MIN_VALID_CELLS:
@@ -144,8 +135,9 @@ def map_lookup_scene(
     graph = LookupGraph(encoder, lookup_map, settings.retrieve_frames, settings.temperature)
     mapping_s = time.perf_counter() - started
     training = {
-        "dataset": dataset.summary(),
+        "dataset": all_frames.summary(),
         "frames": lookup_map.frames,
+        "holdout": {"spec": settings.holdout, "gap": settings.holdout_gap, "frames": len(held.frames) if held else 0},
         "resolution": [settings.height, settings.width],
         "valid_cell_fraction": float(lookup_map.valid_fc.mean()),
         "mapping_seconds": round(mapping_s, 1),
@@ -158,13 +150,16 @@ def map_lookup_scene(
     image_b1hw = image_tensor(sample.image_hw)
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(f".{out.name}.partial-{os.getpid()}")
+    report = None
     try:
         export_graph(graph, graph, (image_b1hw,), [INPUT_NAME], [OUTPUT_NAME], partial, contract)
         check_parity(graph, partial, image_b1hw, tolerance=PARITY_TOLERANCE_M)
         size = partial.stat().st_size
         if size > limit_bytes:
             raise MapError(f"the scene file is {size / 1e6:.1f} MB, over the limit of {settings.max_file_mb:g} MB")
+        if held is not None:
+            report = gate_on_held_out(partial, held, contract, training["holdout"], settings.min_pct_10cm_5deg, out)
         os.replace(partial, out)
     finally:
         partial.unlink(missing_ok=True)
-    return contract
+    return contract, report

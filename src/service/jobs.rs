@@ -1,0 +1,284 @@
+//! Capture jobs as the service runs them (issue 17): accepting a capture (authorization, parameters, the checked
+//! extraction and the trainer's check), the queue's loop, and one job from its run to its registration, which
+//! goes through [`Service::register`], the path of `PUT /v1/scenes/{scene}` (contract, warm-up, atomic swap), and
+//! only when the scene file's held-out accuracy reaches the job's minimum. Metrics: `ascore_jobs{state}`,
+//! `ascore_jobs_total{outcome}`, `ascore_job_duration_seconds{outcome}`.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use tokio::sync::watch;
+
+use super::{Scope, Service};
+use crate::Error;
+use crate::jobs::runner::RunFailure;
+use crate::jobs::{
+    JobError, JobId, JobParams, JobRecord, JobState, Jobs, MappingMethod, RunSpec, StartedJob,
+};
+use crate::scene::SceneId;
+
+/// The capture query as the transport read it, before validation.
+#[derive(Debug, Clone, Default)]
+pub struct CaptureRequest {
+    /// `lookup` (default) or `regression`.
+    pub method: Option<String>,
+    /// Regression's training budget in minutes.
+    pub minutes: Option<f64>,
+    /// The job's minimum share of held-out frames within 10 cm / 5 deg, percent.
+    pub min_accuracy_pct: Option<f64>,
+    /// The trainer's `--holdout-gap` in frame numbers.
+    pub holdout_gap: Option<u32>,
+}
+
+/// The trainer's default `--holdout-gap`: 20 frames (two thirds of a second at 30 Hz) between what maps and
+/// what measures.
+const DEFAULT_HOLDOUT_GAP: u32 = 20;
+
+impl Service {
+    fn jobs_table(&self) -> Result<&Arc<Jobs>, Error> {
+        self.jobs.as_ref().ok_or(Error::CapturesDisabled)
+    }
+
+    /// The admin token, the scene id and the job parameters of a capture upload, checked before its body is read.
+    pub fn authorize_capture(
+        &self,
+        token: Option<&str>,
+        scene: &str,
+        request: CaptureRequest,
+    ) -> Result<(SceneId, JobParams), Error> {
+        self.authorize(Scope::Admin, token)?;
+        self.jobs_table()?;
+        let scene = SceneId::parse(scene)?;
+        let method = match request.method.as_deref().unwrap_or("lookup") {
+            "lookup" => MappingMethod::Lookup,
+            "regression" => MappingMethod::Regression,
+            other => {
+                return Err(Error::InvalidRequest(format!("method {other:?}: use lookup or regression")));
+            }
+        };
+        if let Some(minutes) = request.minutes {
+            if method != MappingMethod::Regression {
+                return Err(Error::InvalidRequest("minutes is the budget of method=regression".into()));
+            }
+            if !(minutes.is_finite() && minutes > 0.0) {
+                return Err(Error::InvalidRequest(format!("minutes must be positive, got {minutes}")));
+            }
+            let budget_minutes = self.config.jobs.time_budget.as_secs_f64() / 60.0;
+            if minutes > budget_minutes {
+                return Err(Error::InvalidRequest(format!(
+                    "minutes {minutes} is more than the server's job time budget of {budget_minutes} minutes"
+                )));
+            }
+        }
+        let min_accuracy_pct = request.min_accuracy_pct.unwrap_or(self.config.jobs.min_accuracy_pct);
+        if !(0.0..=100.0).contains(&min_accuracy_pct) {
+            return Err(Error::InvalidRequest(format!(
+                "min_accuracy_pct must be in [0, 100], got {min_accuracy_pct}"
+            )));
+        }
+        let params = JobParams {
+            method,
+            minutes: request.minutes,
+            min_accuracy_pct,
+            holdout_gap: request.holdout_gap.unwrap_or(DEFAULT_HOLDOUT_GAP),
+        };
+        Ok((scene, params))
+    }
+
+    /// Where the transport writes a capture's body while it arrives, and the limit on its size.
+    pub fn capture_upload_path(&self) -> Result<(PathBuf, u64), Error> {
+        Ok((self.jobs_table()?.incoming_path(), self.config.jobs.limits.max_archive_bytes))
+    }
+
+    /// Accepts the capture received at `archive` (removed whatever happens): extraction, the trainer's check,
+    /// then the job is queued. A refusal (`invalid_capture`) leaves nothing in the jobs folder.
+    pub async fn submit_capture(
+        &self,
+        scene: SceneId,
+        params: JobParams,
+        archive: PathBuf,
+    ) -> Result<JobRecord, Error> {
+        let jobs = self.jobs_table()?.clone();
+        let limits = self.config.jobs.limits;
+        let accepted =
+            tokio::task::spawn_blocking(move || jobs.accept(scene.as_str(), params, &archive, &limits))
+                .await
+                .map_err(|e| Error::Internal(format!("capture check panicked: {e}")))?;
+        match &accepted {
+            Ok(record) => {
+                tracing::info!(job = %record.id, scene = record.scene, frames = record.capture.frames, "capture accepted");
+                self.record_job_counts();
+            }
+            Err(error) => {
+                self.metrics.jobs_total.with_label_values(&["rejected"]).inc();
+                tracing::info!(code = error.code(), %error, "capture refused");
+            }
+        }
+        accepted
+    }
+
+    /// Every job, oldest first.
+    pub fn jobs(&self, token: Option<&str>) -> Result<Vec<JobRecord>, Error> {
+        self.authorize(Scope::Admin, token)?;
+        Ok(self.jobs_table()?.list())
+    }
+
+    /// One job.
+    pub fn job(&self, token: Option<&str>, id: &str) -> Result<JobRecord, Error> {
+        self.authorize(Scope::Admin, token)?;
+        self.jobs_table()?.get(&JobId::parse(id)?)
+    }
+
+    /// The job's record now and at each change (the events stream).
+    pub fn job_updates(&self, token: Option<&str>, id: &str) -> Result<watch::Receiver<JobRecord>, Error> {
+        self.authorize(Scope::Admin, token)?;
+        self.jobs_table()?.subscribe(&JobId::parse(id)?)
+    }
+
+    /// Cancels a job and waits (at most `CANCEL_WAIT`) until a running one has stopped; the record then.
+    pub async fn cancel_job(&self, token: Option<&str>, id: &str) -> Result<JobRecord, Error> {
+        self.authorize(Scope::Admin, token)?;
+        let jobs = self.jobs_table()?;
+        let id = JobId::parse(id)?;
+        let now = jobs.cancel(&id)?;
+        self.record_job_counts();
+        if now.state.is_final() {
+            self.metrics.jobs_total.with_label_values(&["cancelled"]).inc();
+            return Ok(now);
+        }
+        let mut updates = jobs.subscribe(&id)?;
+        // The run's process gets its SIGTERM grace (5 s) and a poll; past that the answer says "still running".
+        let _ = tokio::time::timeout(CANCEL_WAIT, updates.wait_for(|record| record.state.is_final())).await;
+        jobs.get(&id)
+    }
+
+    /// Runs queued jobs, `jobs_concurrency` at once, until the process ends.
+    pub async fn run_jobs(self) {
+        let Some(jobs) = self.jobs.clone() else { return };
+        let places = Arc::new(tokio::sync::Semaphore::new(self.config.jobs.concurrency));
+        self.record_job_counts();
+        loop {
+            let Ok(place) = places.clone().acquire_owned().await else { return };
+            let job = jobs.next().await;
+            self.record_job_counts();
+            let service = self.clone();
+            tokio::spawn(async move {
+                service.run_job(job).await;
+                drop(place);
+            });
+        }
+    }
+
+    async fn run_job(&self, job: StartedJob) {
+        let jobs = self.jobs.clone().expect("run_jobs runs only with jobs");
+        let started = Instant::now();
+        tracing::info!(job = %job.id, scene = job.scene, method = job.params.method.label(), "job started");
+        let outcome = self.map_and_register(&jobs, &job).await;
+        let (state, error) = match outcome {
+            Ok(sha256) => {
+                let _ = jobs.update(&job.id, |record| record.sha256 = Some(sha256));
+                (JobState::Done, None)
+            }
+            Err(None) => (JobState::Cancelled, None),
+            Err(Some(error)) => (JobState::Failed, Some(error)),
+        };
+        let label = state.label();
+        match jobs.finish(&job.id, state, error.clone()) {
+            Ok(_) => {}
+            Err(e) => tracing::error!(job = %job.id, %e, "job's end not recorded"),
+        }
+        self.metrics.jobs_total.with_label_values(&[label]).inc();
+        self.metrics.job_seconds.with_label_values(&[label]).observe(started.elapsed().as_secs_f64());
+        self.record_job_counts();
+        match error {
+            None => tracing::info!(job = %job.id, scene = job.scene, state = label, "job ended"),
+            Some(e) => {
+                tracing::warn!(job = %job.id, scene = job.scene, code = e.code, message = e.message, "job failed")
+            }
+        }
+    }
+
+    /// The run, the accuracy gate and the registration: the registered file's SHA-256, or `None` when cancelled,
+    /// or why it failed.
+    async fn map_and_register(&self, jobs: &Arc<Jobs>, job: &StartedJob) -> Result<String, Option<JobError>> {
+        let fail = |code: &str, message: String| Some(JobError { code: code.into(), message });
+        let runner = jobs.runner().clone();
+        let (table, id, run_job) = (jobs.clone(), job.id.clone(), job.clone());
+        let time_budget = self.config.jobs.time_budget;
+        let scene_file = tokio::task::spawn_blocking(move || {
+            let spec = RunSpec {
+                capture: &run_job.capture,
+                work: &run_job.work,
+                params: &run_job.params,
+                time_budget,
+            };
+            let mut on_progress = |progress| {
+                let _ = table.update(&id, |record| record.progress = Some(progress));
+            };
+            runner.run(&spec, &run_job.cancel, &mut on_progress)
+        })
+        .await
+        .map_err(|e| fail("internal", format!("the run panicked: {e}")))?
+        .map_err(|failure| match failure {
+            RunFailure::Cancelled => None,
+            RunFailure::TimeBudget(budget) => fail(
+                "time_budget",
+                format!(
+                    "the mapping ran past the job time budget of {} s (jobs_time_budget_s)",
+                    budget.as_secs()
+                ),
+            ),
+            RunFailure::Failed(message) => fail("mapping_failed", message),
+        })?;
+        let _ = jobs.update(&job.id, |record| record.state = JobState::Validating);
+        self.record_job_counts();
+        let bytes = tokio::fs::read(&scene_file)
+            .await
+            .map_err(|e| fail("io_error", format!("{}: {e}", scene_file.display())))?;
+        let accuracy = crate::model::read_onnx(&bytes)
+            .map_err(|e| fail(e.code(), e.to_string()))?
+            .1
+            .raw
+            .get("accuracy")
+            .cloned()
+            .unwrap_or(serde_json::Value::Null);
+        let _ = jobs.update(&job.id, |record| record.accuracy = Some(accuracy.clone()));
+        let reached = accuracy.get("pct_10cm_5deg").and_then(serde_json::Value::as_f64);
+        let held_out =
+            accuracy.get("source").and_then(serde_json::Value::as_str) == Some("held-out frames of this run");
+        match reached {
+            Some(pct) if held_out && pct >= job.params.min_accuracy_pct => {}
+            _ => {
+                return Err(fail(
+                    "below_min_accuracy",
+                    format!(
+                        "{} of the held-out frames are within 10 cm / 5 deg, under the job's minimum of {} %; the \
+                         scene is not registered",
+                        reached.map_or("none".into(), |p| format!("{p:.1} %")),
+                        job.params.min_accuracy_pct
+                    ),
+                ));
+            }
+        }
+        if job.cancel.load(std::sync::atomic::Ordering::SeqCst) {
+            return Err(None);
+        }
+        let scene = SceneId::parse(&job.scene).map_err(|e| fail(e.code(), e.to_string()))?;
+        let place = self.upload_place_wait().await;
+        let (entry, _) =
+            self.register(place, scene, bytes).await.map_err(|e| fail(e.code(), e.to_string()))?;
+        Ok(entry.info.sha256)
+    }
+
+    fn record_job_counts(&self) {
+        if let Some(jobs) = &self.jobs {
+            for (state, count) in jobs.active_counts() {
+                self.metrics.jobs.with_label_values(&[state.label()]).set(count as i64);
+            }
+        }
+    }
+}
+
+/// How long `DELETE /v1/jobs/{job}` waits for a running job to stop.
+const CANCEL_WAIT: std::time::Duration = std::time::Duration::from_secs(10);
