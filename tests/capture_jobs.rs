@@ -3,7 +3,8 @@
 //! shared RedKitchen frames, the shared ALIKE-n encoder:
 //! - a capture followed by its server-sent events to `done`, the scene then localizing frames it did not map;
 //! - a server killed during a job and started again over the same jobs folder: the job runs again and finishes,
-//!   or, with one attempt allowed, fails with the reason; the leftover mapping process is stopped;
+//!   or, with one attempt allowed, fails with the reason; the leftover mapping process is stopped; a server
+//!   stopped by SIGTERM stops the run first and gives the attempt back;
 //! - two captures at once: the second queues, both finish; a cancelled job stops its process and the old scene
 //!   still serves;
 //! - hostile archives refused with problem+json, nothing left in the jobs folder or written outside it.
@@ -130,6 +131,26 @@ fn job(client: &Client, server: &ServerProcess, id: &str) -> Value {
     response.json().expect("job")
 }
 
+fn list_jobs(client: &Client, server: &ServerProcess) -> Value {
+    let response = client.get(server.url("/v1/jobs")).bearer_auth(ADMIN_TOKEN).send().expect("GET jobs");
+    assert_eq!(response.status(), 200);
+    response.json().expect("jobs")
+}
+
+/// Waits until the job's trainer runs in `work` (and, with `pid_file`, has its pid file, by which the next
+/// server finds a leftover run).
+fn wait_for_trainer(work: &Path, pid_file: bool) {
+    let started = Instant::now();
+    while (pid_file && !work.join("pid").is_file()) || processes_in(work).is_empty() {
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "the trainer did not start in {}",
+            work.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 fn wait_for(client: &Client, server: &ServerProcess, id: &str, done: impl Fn(&Value) -> bool) -> Value {
     let started = Instant::now();
     loop {
@@ -233,8 +254,12 @@ fn a_capture_becomes_a_scene_that_localizes_frames_it_did_not_map() {
     let root = tempfile::tempdir().expect("temp");
     let JobServer { server, .. } = start(root.path(), &[]);
     let client = client();
+    let archive = kitchen_capture();
+    let archive_mb = archive.len() as f64 / 1e6;
+    let uploaded = Instant::now();
     let (status, accepted) =
-        upload(&client, &server, "kitchen", "?holdout_gap=2&min_accuracy_pct=80", kitchen_capture());
+        upload(&client, &server, "kitchen", "?holdout_gap=2&min_accuracy_pct=80", archive);
+    let accepted_after = uploaded.elapsed();
     assert_eq!(status, 202, "{accepted}");
     assert_eq!(accepted["capture"]["layout"], "flat");
     assert_eq!(accepted["capture"]["frames"], 50);
@@ -246,6 +271,12 @@ fn a_capture_becomes_a_scene_that_localizes_frames_it_did_not_map() {
     let id = accepted["id"].as_str().expect("id").to_owned();
 
     let events = follow_events(&server, &id);
+    eprintln!(
+        "capture of {archive_mb:.1} MB: 202 after {accepted_after:?} (upload, extraction, check), done after {:?}, \
+         {} events",
+        uploaded.elapsed(),
+        events.len()
+    );
     let states: Vec<&str> = events.iter().map(|e| e["state"].as_str().expect("state")).collect();
     let last = events.last().expect("events");
     assert_eq!(last["state"], "done", "{last}\n{}", server.log());
@@ -282,7 +313,7 @@ fn a_capture_becomes_a_scene_that_localizes_frames_it_did_not_map() {
 }
 
 #[test]
-fn a_job_interrupted_by_a_killed_server_runs_again_or_fails_with_the_reason() {
+fn a_job_interrupted_by_a_stopped_server_runs_again_or_fails_with_the_reason() {
     let root = tempfile::tempdir().expect("temp");
     let client = client();
     let JobServer { server, jobs } = start(root.path(), &[]);
@@ -323,12 +354,7 @@ fn a_job_interrupted_by_a_killed_server_runs_again_or_fails_with_the_reason() {
     let id = accepted["id"].as_str().expect("a string").to_owned();
     wait_for(&client, &server, &id, |r| r["state"] == "running");
     let work = jobs.join(&id).join("work");
-    let started = Instant::now();
-    // The run's pid file is what the next server finds the leftover process by.
-    while !work.join("pid").is_file() || processes_in(&work).is_empty() {
-        assert!(started.elapsed() < Duration::from_secs(60), "the trainer did not start");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_trainer(&work, true);
     server.kill();
     let JobServer { server, .. } = start(root.path(), &[("ASCORE_JOBS_MAX_ATTEMPTS", "1")]);
     let failed = job(&client, &server, &id);
@@ -342,6 +368,27 @@ fn a_job_interrupted_by_a_killed_server_runs_again_or_fails_with_the_reason() {
         std::thread::sleep(Duration::from_millis(20));
     }
     assert_eq!(sha_of(&client, &server, "kitchen2"), None);
+
+    // A graceful stop (SIGTERM, as a deploy sends) stops the run and gives its attempt back: with one attempt
+    // allowed, the next start still runs the job to the end.
+    let (status, accepted) = upload(&client, &server, "kitchen3", "?holdout_gap=2", kitchen_capture());
+    assert_eq!(status, 202);
+    let id = accepted["id"].as_str().expect("id").to_owned();
+    let work = jobs.join(&id).join("work");
+    wait_for_trainer(&work, false);
+    let mut server = server;
+    server.terminate();
+    let exited = server.wait_exit(Duration::from_secs(30)).expect("the server exits after SIGTERM");
+    eprintln!("SIGTERM during a job: exited after {exited:?}");
+    assert!(processes_in(&work).is_empty(), "the run was stopped before the server exited");
+    let JobServer { server, .. } = start(root.path(), &[("ASCORE_JOBS_MAX_ATTEMPTS", "1")]);
+    let queued = job(&client, &server, &id);
+    assert!(
+        queued["events"][0].as_str().expect("an event").contains("the server shut down during attempt 1"),
+        "{queued}"
+    );
+    let done = wait_for(&client, &server, &id, |r| r["finished_at"].is_string());
+    assert_eq!((done["state"].as_str(), done["attempt"].as_u64()), (Some("done"), Some(1)), "{done}");
 }
 
 #[test]
@@ -374,13 +421,7 @@ fn two_captures_queue_and_a_cancelled_job_leaves_the_old_scene_serving() {
         assert!(started.elapsed() < JOB_WITHIN, "{states:?}");
         std::thread::sleep(Duration::from_millis(50));
     }
-    let listed: Value = client
-        .get(server.url("/v1/jobs"))
-        .bearer_auth(ADMIN_TOKEN)
-        .send()
-        .expect("request")
-        .json()
-        .expect("JSON");
+    let listed = list_jobs(&client, &server);
     assert_eq!(listed["jobs"].as_array().expect("an array").len(), 2);
     for id in &ids {
         let record = wait_for(&client, &server, id, |r| r["finished_at"].is_string());
@@ -395,11 +436,7 @@ fn two_captures_queue_and_a_cancelled_job_leaves_the_old_scene_serving() {
     let id = accepted["id"].as_str().expect("a string").to_owned();
     wait_for(&client, &server, &id, |r| r["state"] == "running");
     let work = jobs.join(&id).join("work");
-    let started = Instant::now();
-    while processes_in(&work).is_empty() {
-        assert!(started.elapsed() < Duration::from_secs(30), "the trainer did not start");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_trainer(&work, false);
     let response = client
         .delete(server.url(&format!("/v1/jobs/{id}")))
         .bearer_auth(ADMIN_TOKEN)
@@ -568,13 +605,7 @@ fn hostile_archives_are_refused_and_leave_nothing_behind() {
     }
     let (status, problem) = upload(&client, &server, "Not.A.Scene", "", b"x".to_vec());
     assert_eq!((status, problem["code"].as_str()), (400, Some("invalid_scene_id")), "{problem}");
-    let jobs_list: Value = client
-        .get(server.url("/v1/jobs"))
-        .bearer_auth(ADMIN_TOKEN)
-        .send()
-        .expect("request")
-        .json()
-        .expect("JSON");
+    let jobs_list = list_jobs(&client, &server);
     assert_eq!(jobs_list["jobs"], serde_json::json!([]));
     let metrics = client.get(server.url("/metrics")).send().expect("metrics").text().expect("text");
     assert!(metrics.contains("ascore_jobs_total{outcome=\"rejected\"} 14"), "{metrics}");

@@ -90,6 +90,7 @@ async fn receive(request: Request, path: &FsPath, limit_bytes: u64) -> Result<u6
         (status = 413, description = "Archive over capture_max_bytes", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 422, description = "Refused capture (invalid_capture): an entry outside the folder, a link, too many entries or bytes, an image over the pixel limit, a truncated archive, or a layout, pose or intrinsics the trainer's check rejects", body = ProblemDetails, content_type = "application/problem+json"),
         (status = 501, description = "No trainer configured (captures_disabled)", body = ProblemDetails, content_type = "application/problem+json"),
+        (status = 503, description = "No upload place (max_concurrent_uploads) came free within upload_timeout_ms", body = ProblemDetails, content_type = "application/problem+json"),
     ),
     security(("bearer" = [])),
 )]
@@ -115,6 +116,15 @@ pub async fn submit(
             return Err(Problem(error));
         }
     };
+    // Captures are uploads: they share the `max_concurrent_uploads` places, which bounds the disk that archives
+    // being received take to that many times `capture_max_bytes`. A capture waits for its place (a second app
+    // uploading at the same moment is queued, not refused) for at most `upload_timeout_ms`, then 503.
+    let waited =
+        tokio::time::timeout(service.config.transport.upload_timeout, service.upload_place_wait()).await;
+    let Ok(place) = waited else {
+        drain(request, service.config.max_image_bytes).await;
+        return Err(Problem(Error::Overloaded { retry_after_s: service.config.retry_after_s }));
+    };
     let (path, limit_bytes) = service.capture_upload_path()?;
     check_declared_length(&headers, usize::try_from(limit_bytes).unwrap_or(usize::MAX))?;
     let timeout = service.config.transport.upload_timeout;
@@ -122,7 +132,9 @@ pub async fn submit(
         let _ = std::fs::remove_file(&path);
         Error::BodyTimeout { timeout_ms: timeout.as_millis() as u64 }
     })??;
-    let record = service.submit_capture(scene, params, path).await?;
+    let record = service.submit_capture(scene, params, path).await;
+    drop(place);
+    let record = record?;
     let mut response = (StatusCode::ACCEPTED, Json(&record)).into_response();
     if let Ok(location) = HeaderValue::from_str(&format!("/v1/jobs/{}", record.id)) {
         response.headers_mut().insert(header::LOCATION, location);

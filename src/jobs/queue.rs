@@ -38,6 +38,8 @@ pub struct Jobs {
     queued: Notify,
     salt: RandomState,
     counter: AtomicU64,
+    /// Set by [`Jobs::shut_down`]: no job starts or ends any more in this process.
+    stopping: AtomicBool,
 }
 
 /// What the queue hands the worker that runs a job.
@@ -82,6 +84,7 @@ impl Jobs {
             queued: Notify::new(),
             salt: RandomState::new(),
             counter: AtomicU64::new(0),
+            stopping: AtomicBool::new(false),
         };
         let entries = fs::read_dir(&jobs.root).map_err(|e| Error::io(&jobs.root, e))?;
         let mut found = Vec::new();
@@ -286,6 +289,9 @@ impl Jobs {
     }
 
     fn start(&self, id: &JobId) -> Result<Option<StartedJob>, Error> {
+        if self.is_stopping() {
+            return Ok(None);
+        }
         let cancel = match lock(&self.table).get(id) {
             Some(slot) if slot.record.borrow().state == JobState::Queued => slot.cancel.clone(),
             _ => return Ok(None),
@@ -327,6 +333,43 @@ impl Jobs {
             }
             ended => Err(Error::JobEnded { id: id.to_string(), state: ended.label() }),
         }
+    }
+
+    /// The server is shutting down (SIGTERM): every running job is put back to `queued` on disk with its attempt
+    /// given back (a deploy is not a crash), and its run is stopped through its cancel flag (the runner's
+    /// SIGTERM, then SIGKILL after 5 s; the runtime waits for that before the process exits). From now on no job
+    /// starts, and the end of a stopped run is not recorded ([`Jobs::is_stopping`]).
+    pub fn shut_down(&self) {
+        self.stopping.store(true, Ordering::SeqCst);
+        let running: Vec<(JobId, Arc<AtomicBool>)> = lock(&self.table)
+            .iter()
+            .filter(|(_, slot)| {
+                matches!(slot.record.borrow().state, JobState::Running | JobState::Validating)
+            })
+            .map(|(id, slot)| (id.clone(), slot.cancel.clone()))
+            .collect();
+        for (id, cancel) in running {
+            let requeued = self.update(&id, |record| {
+                record.events.push(format!(
+                    "{}: the server shut down during attempt {}; queued again for its next start",
+                    now_rfc3339(),
+                    record.attempt
+                ));
+                record.state = JobState::Queued;
+                record.attempt = record.attempt.saturating_sub(1);
+                record.progress = None;
+            });
+            cancel.store(true, Ordering::SeqCst);
+            match requeued {
+                Ok(_) => tracing::info!(job = %id, "job stopped by the shutdown; queued for the next start"),
+                Err(error) => tracing::error!(job = %id, %error, "job stopped by the shutdown not recorded"),
+            }
+        }
+    }
+
+    /// Whether [`Jobs::shut_down`] was called.
+    pub fn is_stopping(&self) -> bool {
+        self.stopping.load(Ordering::SeqCst)
     }
 
     /// The runner.

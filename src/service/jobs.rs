@@ -175,6 +175,10 @@ impl Service {
         let started = Instant::now();
         tracing::info!(job = %job.id, scene = job.scene, method = job.params.method.label(), "job started");
         let outcome = self.map_and_register(&jobs, &job).await;
+        if jobs.is_stopping() && outcome.is_err() {
+            // Stopped by the shutdown: the record already says `queued` for the next start.
+            return;
+        }
         let (state, error) = match outcome {
             Ok(sha256) => {
                 let _ = jobs.update(&job.id, |record| record.sha256 = Some(sha256));
@@ -213,8 +217,15 @@ impl Service {
                 params: &run_job.params,
                 time_budget,
             };
-            let mut on_progress = |progress| {
-                let _ = table.update(&id, |record| record.progress = Some(progress));
+            // At most one record change per PROGRESS_EVERY (each is a write of job.json and an event), and
+            // always the line that completes a stage.
+            let mut last: Option<Instant> = None;
+            let mut on_progress = |progress: crate::jobs::Progress| {
+                let stage_done = progress.done >= progress.total;
+                if stage_done || last.is_none_or(|t| t.elapsed() >= PROGRESS_EVERY) {
+                    last = Some(Instant::now());
+                    let _ = table.update(&id, |record| record.progress = Some(progress));
+                }
             };
             runner.run(&spec, &run_job.cancel, &mut on_progress)
         })
@@ -279,6 +290,9 @@ impl Service {
         }
     }
 }
+
+/// The most often a running job's progress changes its record.
+const PROGRESS_EVERY: std::time::Duration = std::time::Duration::from_millis(500);
 
 /// How long `DELETE /v1/jobs/{job}` waits for a running job to stop.
 const CANCEL_WAIT: std::time::Duration = std::time::Duration::from_secs(10);

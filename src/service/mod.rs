@@ -105,9 +105,13 @@ impl Service {
         self.draining.load(Ordering::SeqCst)
     }
 
-    /// Marks the start of shutdown.
+    /// Marks the start of shutdown; capture jobs that are running are stopped and queued again for the next
+    /// start, without using one of their attempts ([`crate::jobs::Jobs::shut_down`]).
     pub fn begin_draining(&self) {
         self.draining.store(true, Ordering::SeqCst);
+        if let Some(jobs) = &self.jobs {
+            jobs.shut_down();
+        }
     }
 }
 
@@ -119,6 +123,17 @@ fn open_jobs(config: &ServeConfig) -> Result<Option<Arc<crate::jobs::Jobs>>, Err
     let (Some(command), Some(encoder)) = (&jobs.trainer, &jobs.encoder) else { return Ok(None) };
     if !encoder.is_file() {
         return Err(Error::Config(format!("jobs_encoder {}: no such file", encoder.display())));
+    }
+    // A trainer that cannot start would fail every upload with a 500: say so at start instead.
+    let program = std::path::Path::new(&command[0]);
+    let found = if program.components().count() > 1 {
+        program.is_file()
+    } else {
+        std::env::var_os("PATH")
+            .is_some_and(|path| std::env::split_paths(&path).any(|dir| dir.join(program).is_file()))
+    };
+    if !found {
+        return Err(Error::Config(format!("jobs_trainer {:?}: no such program", command[0])));
     }
     let dir = match &jobs.dir {
         Some(dir) => dir.clone(),
