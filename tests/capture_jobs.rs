@@ -7,7 +7,9 @@
 //!   stopped by SIGTERM stops the run first and gives the attempt back;
 //! - two captures at once: the second queues, both finish; a cancelled job stops its process and the old scene
 //!   still serves;
-//! - hostile archives refused with problem+json, nothing left in the jobs folder or written outside it.
+//! - hostile archives refused with problem+json, nothing left in the jobs folder or written outside it;
+//! - the same over gRPC (`ascore.v1.Jobs`): a capture in chunks, `Watch` followed to `done`, `Cancel` of an
+//!   ended job refused with its stable code.
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -621,4 +623,92 @@ fn zip_with_symlink() -> Vec<u8> {
     let mut writer = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
     writer.add_symlink("frames", "/etc", zip::write::SimpleFileOptions::default()).expect("zip symlink");
     writer.finish().expect("zip").into_inner()
+}
+
+/// The gRPC address a server logs ("serving gRPC address=...").
+fn grpc_address(server: &ServerProcess) -> String {
+    let started = Instant::now();
+    loop {
+        let log = server.log();
+        let found = log.lines().find(|line| line.contains("serving gRPC")).and_then(|line| {
+            let rest = line.split("address=").nth(1)?;
+            Some(
+                rest.chars().take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':').collect::<String>(),
+            )
+        });
+        if let Some(address) = found {
+            return address;
+        }
+        assert!(started.elapsed() < Duration::from_secs(20), "no gRPC address in the log: {log}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn authorized<T>(message: T) -> tonic::Request<T> {
+    let mut request = tonic::Request::new(message);
+    let value = format!("Bearer {ADMIN_TOKEN}").parse().expect("metadata");
+    request.metadata_mut().insert("authorization", value);
+    request
+}
+
+#[test]
+fn a_capture_over_grpc_is_watched_to_done() {
+    use ascore::grpc::proto::{self, jobs_client::JobsClient};
+    let root = tempfile::tempdir().expect("temp");
+    let JobServer { server, .. } = start(root.path(), &[("ASCORE_GRPC_LISTEN", "127.0.0.1:0")]);
+    let address = grpc_address(&server);
+    let archive = kitchen_capture();
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
+    let (states, last, ended_code) = runtime.block_on(async {
+        let channel = tonic::transport::Channel::from_shared(format!("http://{address}"))
+            .expect("uri")
+            .connect()
+            .await
+            .expect("connect");
+        let mut client = JobsClient::new(channel);
+        // 1 MiB chunks; the first one names the scene and the parameters.
+        let chunks: Vec<proto::CaptureChunk> = archive
+            .chunks(1 << 20)
+            .enumerate()
+            .map(|(i, data)| proto::CaptureChunk {
+                scene: if i == 0 { "kitchen".into() } else { String::new() },
+                holdout_gap: (i == 0).then_some(2),
+                data: data.to_vec(),
+                ..Default::default()
+            })
+            .collect();
+        let accepted = client
+            .submit_capture(authorized(tokio_stream::iter(chunks)))
+            .await
+            .expect("SubmitCapture")
+            .into_inner();
+        assert_eq!(accepted.state, "queued");
+        let record: Value = serde_json::from_str(&accepted.record_json).expect("record_json");
+        assert_eq!(record["capture"]["mapping_frames"], 31);
+        let mut watch = client
+            .watch(authorized(proto::JobRequest { job: accepted.id.clone() }))
+            .await
+            .expect("Watch")
+            .into_inner();
+        let mut states = Vec::new();
+        let mut last = None;
+        while let Some(job) = watch.message().await.expect("a Watch message") {
+            states.push(job.state.clone());
+            last = Some(job);
+        }
+        let last = last.expect("Watch sent the job");
+        let refused = client
+            .cancel(authorized(proto::JobRequest { job: accepted.id.clone() }))
+            .await
+            .expect_err("an ended job cannot be cancelled");
+        assert_eq!(refused.code(), tonic::Code::FailedPrecondition);
+        let code = refused.metadata().get("ascore-code").and_then(|v| v.to_str().ok()).map(str::to_owned);
+        let listed = client.list(authorized(proto::ListJobsRequest {})).await.expect("List").into_inner();
+        assert_eq!(listed.jobs.len(), 1);
+        (states, last, code)
+    });
+    assert_eq!(last.state, "done", "{last:?}");
+    assert!(states.contains(&"running".to_owned()), "{states:?}");
+    assert_eq!(ended_code.as_deref(), Some("job_ended"));
+    assert_eq!(sha_of(&client(), &server, "kitchen").as_deref(), Some(last.sha256.as_str()));
 }

@@ -495,7 +495,7 @@ fn scenes_over_grpc_put_get_list_delete_with_health_and_reflection() {
             panic!("not a service list: {answer:?}");
         };
         let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
-        for name in ["ascore.v1.Localizer", "ascore.v1.Scenes", "grpc.health.v1.Health"] {
+        for name in ["ascore.v1.Localizer", "ascore.v1.Scenes", "ascore.v1.Jobs", "grpc.health.v1.Health"] {
             assert!(names.iter().any(|n| n == name), "{name} in {names:?}");
         }
 

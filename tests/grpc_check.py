@@ -125,7 +125,7 @@ def run(address: str, grpc_address: str, checks: Checks, work: Path) -> None:
         query = reflection_pb2.ServerReflectionRequest(list_services="")
         listed = next(iter(reflection.ServerReflectionInfo(iter([query]), timeout=10)))
         names = sorted(s.name for s in listed.list_services_response.service)
-        wanted = {"ascore.v1.Localizer", "ascore.v1.Scenes", "grpc.health.v1.Health"}
+        wanted = {"ascore.v1.Localizer", "ascore.v1.Scenes", "ascore.v1.Jobs", "grpc.health.v1.Health"}
         checks.check(wanted <= set(names), f"reflection lists {names}")
 
 

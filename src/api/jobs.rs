@@ -4,7 +4,6 @@
 //! route needs the admin token.
 
 use std::convert::Infallible;
-use std::path::Path as FsPath;
 
 use axum::Json;
 use axum::extract::{Path, Query, Request, State};
@@ -13,13 +12,12 @@ use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use http_body_util::BodyExt;
 use serde::{Deserialize, Serialize};
-use tokio::io::AsyncWriteExt;
 
 use super::problem::{Problem, ProblemDetails};
 use super::{AppState, bearer, check_declared_length, drain};
 use crate::Error;
 use crate::jobs::JobRecord;
-use crate::service::CaptureRequest;
+use crate::service::{CaptureFile, CaptureRequest};
 
 /// The query of a capture upload.
 #[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
@@ -44,32 +42,16 @@ pub struct JobList {
     pub jobs: Vec<JobRecord>,
 }
 
-/// Writes the body to `path` as it arrives, refusing it past `limit_bytes`; the file is removed on any error.
-async fn receive(request: Request, path: &FsPath, limit_bytes: u64) -> Result<u64, Error> {
-    let result = async {
-        let mut file = tokio::fs::File::create(path).await.map_err(|e| Error::io(path, e))?;
-        let mut body = request.into_body();
-        let mut received = 0u64;
-        while let Some(frame) = body.frame().await {
-            let frame = frame.map_err(|e| Error::InvalidRequest(format!("cannot read body: {e}")))?;
-            if let Some(data) = frame.data_ref() {
-                received += data.len() as u64;
-                if received > limit_bytes {
-                    return Err(Error::BodyTooLarge {
-                        limit_bytes: usize::try_from(limit_bytes).unwrap_or(usize::MAX),
-                    });
-                }
-                file.write_all(data).await.map_err(|e| Error::io(path, e))?;
-            }
+/// Writes the body into `capture` as it arrives.
+async fn receive(request: Request, capture: &mut CaptureFile) -> Result<(), Error> {
+    let mut body = request.into_body();
+    while let Some(frame) = body.frame().await {
+        let frame = frame.map_err(|e| Error::InvalidRequest(format!("cannot read body: {e}")))?;
+        if let Some(data) = frame.data_ref() {
+            capture.write(data).await?;
         }
-        file.flush().await.map_err(|e| Error::io(path, e))?;
-        Ok(received)
     }
-    .await;
-    if result.is_err() {
-        let _ = tokio::fs::remove_file(path).await;
-    }
-    result
+    Ok(())
 }
 
 /// Uploads a capture; the server maps it as a job.
@@ -125,14 +107,13 @@ pub async fn submit(
         drain(request, service.config.max_image_bytes).await;
         return Err(Problem(Error::Overloaded { retry_after_s: service.config.retry_after_s }));
     };
-    let (path, limit_bytes) = service.capture_upload_path()?;
-    check_declared_length(&headers, usize::try_from(limit_bytes).unwrap_or(usize::MAX))?;
+    let mut capture = service.capture_file().await?;
+    check_declared_length(&headers, usize::try_from(capture.limit_bytes()).unwrap_or(usize::MAX))?;
     let timeout = service.config.transport.upload_timeout;
-    tokio::time::timeout(timeout, receive(request, &path, limit_bytes)).await.map_err(|_| {
-        let _ = std::fs::remove_file(&path);
-        Error::BodyTimeout { timeout_ms: timeout.as_millis() as u64 }
-    })??;
-    let record = service.submit_capture(scene, params, path).await;
+    tokio::time::timeout(timeout, receive(request, &mut capture))
+        .await
+        .map_err(|_| Error::BodyTimeout { timeout_ms: timeout.as_millis() as u64 })??;
+    let record = service.submit_capture(scene, params, capture).await;
     drop(place);
     let record = record?;
     let mut response = (StatusCode::ACCEPTED, Json(&record)).into_response();
@@ -198,22 +179,10 @@ pub async fn events(
     Path(job): Path<String>,
     headers: HeaderMap,
 ) -> Result<impl IntoResponse, Problem> {
-    let mut updates = state.service.job_updates(bearer(&headers), &job)?;
-    // A task forwards the record now and at each change and stops after a final one; the stream then ends with
-    // the channel. A client gone away closes the channel, which stops the task.
-    let (sender, receiver) = tokio::sync::mpsc::channel(16);
-    tokio::spawn(async move {
-        loop {
-            let record = updates.borrow_and_update().clone();
-            let event = Event::default().event("job").json_data(&record).unwrap_or_default();
-            if sender.send(Ok::<_, Infallible>(event)).await.is_err() || record.state.is_final() {
-                return;
-            }
-            if updates.changed().await.is_err() {
-                return;
-            }
-        }
-    });
-    let stream = tokio_stream::wrappers::ReceiverStream::new(receiver);
+    let records = state.service.follow_job(bearer(&headers), &job)?;
+    let stream =
+        tokio_stream::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(records), |record| {
+            Ok::<_, Infallible>(Event::default().event("job").json_data(&record).unwrap_or_default())
+        });
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(std::time::Duration::from_secs(15))))
 }

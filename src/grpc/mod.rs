@@ -1,13 +1,14 @@
-//! The gRPC transport, and the only code that knows tonic: `ascore.v1.Localizer` and `ascore.v1.Scenes`
-//! (proto/ascore/v1/ascore.proto, compiled by build.rs), the standard health service (`grpc.health.v1`: the
-//! overall service and one entry per scene, NOT_SERVING while draining), server reflection, gzip, and the
-//! mapping of [`crate::Error`] to gRPC status codes ([`status`]).
+//! The gRPC transport, and the only code that knows tonic: `ascore.v1.Localizer`, `ascore.v1.Scenes` and
+//! `ascore.v1.Jobs` (proto/ascore/v1/ascore.proto, compiled by build.rs), the standard health service
+//! (`grpc.health.v1`: the overall service and one entry per scene, NOT_SERVING while draining), server
+//! reflection, gzip, and the mapping of [`crate::Error`] to gRPC status codes ([`status`]).
 //!
 //! Handlers are extract -> [`Service`] -> map, as in `api`: the same checks, metrics, bounds and tokens.
 //! gRPC listens on its own port (`grpc_listen`, off when unset): HTTP/1.1 clients and gRPC's HTTP/2 each get a
 //! connection loop built for them, and one port per protocol is what load balancers and Kubernetes probes expect.
 
 mod convert;
+mod jobs;
 mod localizer;
 mod scenes;
 pub mod status;
@@ -100,6 +101,10 @@ pub async fn serve(
         .max_decoding_message_size(message_limit)
         .accept_compressed(tonic::codec::CompressionEncoding::Gzip)
         .send_compressed(tonic::codec::CompressionEncoding::Gzip);
+    let jobs = proto::jobs_server::JobsServer::new(jobs::Jobs::new(service.clone()))
+        .max_decoding_message_size(message_limit)
+        .accept_compressed(tonic::codec::CompressionEncoding::Gzip)
+        .send_compressed(tonic::codec::CompressionEncoding::Gzip);
     tracing::info!(%address, "serving gRPC");
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     // No Nagle: an answer is one small write after the headers, and with Nagle's algorithm against the client's
@@ -120,6 +125,7 @@ pub async fn serve(
         .add_service(reflection_v1alpha)
         .add_service(localizer)
         .add_service(scenes)
+        .add_service(jobs)
         .serve_with_incoming_shutdown(incoming, async move {
             let _ = stopped.await;
         });

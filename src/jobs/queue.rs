@@ -167,8 +167,8 @@ impl Jobs {
         fs::rename(&partial, &path).map_err(|e| Error::io(&path, e))
     }
 
-    /// Accepts a capture: extracts `archive` (then removed) into a new job's folder under `limits`, has the
-    /// runner check it, and queues the job. A refused capture leaves nothing behind.
+    /// Accepts a capture: extracts `archive` into a new job's folder under `limits`, has the runner check it,
+    /// and queues the job. A refused capture leaves no job folder behind (the archive is the caller's).
     pub fn accept(
         &self,
         scene: &str,
@@ -214,7 +214,6 @@ impl Jobs {
             self.persist(&record)?;
             Ok(record)
         })();
-        let _ = fs::remove_file(archive);
         match accepted {
             Ok(record) => {
                 let (sender, _) = watch::channel(record.clone());

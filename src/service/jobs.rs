@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use tokio::sync::watch;
+use tokio::sync::mpsc;
 
 use super::{Scope, Service};
 use crate::Error;
@@ -29,6 +29,52 @@ pub struct CaptureRequest {
     pub min_accuracy_pct: Option<f64>,
     /// The trainer's `--holdout-gap` in frame numbers.
     pub holdout_gap: Option<u32>,
+}
+
+/// A capture archive being received: [`CaptureFile::write`] each piece, then [`Service::submit_capture`]; dropped
+/// before that (a refusal, a timeout, a client gone), the file is removed.
+#[derive(Debug)]
+pub struct CaptureFile {
+    path: PathBuf,
+    file: Option<tokio::fs::File>,
+    received: u64,
+    limit_bytes: u64,
+}
+
+impl CaptureFile {
+    /// Appends `data`; `body_too_large` past `capture_max_bytes`, before anything more is written.
+    pub async fn write(&mut self, data: &[u8]) -> Result<(), Error> {
+        use tokio::io::AsyncWriteExt;
+        self.received += data.len() as u64;
+        if self.received > self.limit_bytes {
+            return Err(Error::BodyTooLarge {
+                limit_bytes: usize::try_from(self.limit_bytes).unwrap_or(usize::MAX),
+            });
+        }
+        let file = self.file.as_mut().ok_or_else(|| Error::Internal("capture file already closed".into()))?;
+        file.write_all(data).await.map_err(|e| Error::io(&self.path, e))
+    }
+
+    /// The bound on the whole archive, in bytes.
+    pub fn limit_bytes(&self) -> u64 {
+        self.limit_bytes
+    }
+
+    /// Flushes and closes the file.
+    async fn close(&mut self) -> Result<(), Error> {
+        use tokio::io::AsyncWriteExt;
+        if let Some(mut file) = self.file.take() {
+            file.flush().await.map_err(|e| Error::io(&self.path, e))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for CaptureFile {
+    fn drop(&mut self) {
+        // Whatever happened, the archive does not stay: `Jobs::accept` extracts what it keeps.
+        let _ = std::fs::remove_file(&self.path);
+    }
 }
 
 /// The trainer's default `--holdout-gap`: 20 frames (two thirds of a second at 30 Hz) between what maps and
@@ -86,25 +132,37 @@ impl Service {
         Ok((scene, params))
     }
 
-    /// Where the transport writes a capture's body while it arrives, and the limit on its size.
-    pub fn capture_upload_path(&self) -> Result<(PathBuf, u64), Error> {
-        Ok((self.jobs_table()?.incoming_path(), self.config.jobs.limits.max_archive_bytes))
+    /// A file in the jobs folder for a capture's archive as it arrives (HTTP's body, gRPC's chunks), bounded by
+    /// `capture_max_bytes`; removed unless it is handed to [`Service::submit_capture`].
+    pub async fn capture_file(&self) -> Result<CaptureFile, Error> {
+        let path = self.jobs_table()?.incoming_path();
+        let file = tokio::fs::File::create(&path).await.map_err(|e| Error::io(&path, e))?;
+        Ok(CaptureFile {
+            path,
+            file: Some(file),
+            received: 0,
+            limit_bytes: self.config.jobs.limits.max_archive_bytes,
+        })
     }
 
-    /// Accepts the capture received at `archive` (removed whatever happens): extraction, the trainer's check,
+    /// Accepts the capture received in `archive` (removed whatever happens): extraction, the trainer's check,
     /// then the job is queued. A refusal (`invalid_capture`) leaves nothing in the jobs folder.
     pub async fn submit_capture(
         &self,
         scene: SceneId,
         params: JobParams,
-        archive: PathBuf,
+        mut archive: CaptureFile,
     ) -> Result<JobRecord, Error> {
+        archive.close().await?;
         let jobs = self.jobs_table()?.clone();
         let limits = self.config.jobs.limits;
-        let accepted =
-            tokio::task::spawn_blocking(move || jobs.accept(scene.as_str(), params, &archive, &limits))
-                .await
-                .map_err(|e| Error::Internal(format!("capture check panicked: {e}")))?;
+        let accepted = tokio::task::spawn_blocking(move || {
+            let accepted = jobs.accept(scene.as_str(), params, &archive.path, &limits);
+            drop(archive);
+            accepted
+        })
+        .await
+        .map_err(|e| Error::Internal(format!("capture check panicked: {e}")))?;
         match &accepted {
             Ok(record) => {
                 tracing::info!(job = %record.id, scene = record.scene, frames = record.capture.frames, "capture accepted");
@@ -130,10 +188,22 @@ impl Service {
         self.jobs_table()?.get(&JobId::parse(id)?)
     }
 
-    /// The job's record now and at each change (the events stream).
-    pub fn job_updates(&self, token: Option<&str>, id: &str) -> Result<watch::Receiver<JobRecord>, Error> {
+    /// The job's record now and at each change, ending after a final one (HTTP's events, gRPC's `Watch`): a
+    /// task forwards the changes and stops when the job has ended or the receiver is dropped (a client gone).
+    pub fn follow_job(&self, token: Option<&str>, id: &str) -> Result<mpsc::Receiver<JobRecord>, Error> {
         self.authorize(Scope::Admin, token)?;
-        self.jobs_table()?.subscribe(&JobId::parse(id)?)
+        let mut updates = self.jobs_table()?.subscribe(&JobId::parse(id)?)?;
+        let (sender, receiver) = mpsc::channel(16);
+        tokio::spawn(async move {
+            loop {
+                let record = updates.borrow_and_update().clone();
+                let ended = record.state.is_final();
+                if sender.send(record).await.is_err() || ended || updates.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(receiver)
     }
 
     /// Cancels a job and waits (at most `CANCEL_WAIT`) until a running one has stopped; the record then.

@@ -27,7 +27,7 @@ use crate::scene::{SceneRegistry, SceneStore, bundled};
 use crate::status::RecentAnswers;
 
 pub use auth::{Scope, bearer_token};
-pub use jobs::CaptureRequest;
+pub use jobs::{CaptureFile, CaptureRequest};
 pub use localize::{LocalizeTarget, Transport};
 pub use scenes::UploadPlace;
 
