@@ -684,6 +684,11 @@ mod tests {
             RawConfig { min_confidence: Some(1.0), ..RawConfig::default() },
             RawConfig { max_image_aspect_ratio: Some(0.5), ..RawConfig::default() },
             RawConfig { body_timeout_ms: Some(0), ..RawConfig::default() },
+            // A trainer without the encoder it maps with, a minimum that is not a percentage, no place for jobs.
+            RawConfig { jobs_trainer: Some("ascore-train".into()), ..RawConfig::default() },
+            RawConfig { jobs_min_accuracy_pct: Some(101.0), ..RawConfig::default() },
+            RawConfig { jobs_concurrency: Some(0), ..RawConfig::default() },
+            RawConfig { capture_max_expanded_bytes: Some(0), ..RawConfig::default() },
         ];
         for raw in bad {
             assert_eq!(ServeConfig::from_raw(raw).expect_err("invalid").code(), "invalid_config");
@@ -692,6 +697,22 @@ mod tests {
             RawConfig::from_env(|k| (k == "ASCORE_WORKERS").then(|| "many".to_owned())).expect_err("bad");
         assert!(error.to_string().contains("ASCORE_WORKERS"), "{error}");
         assert!(toml::from_str::<RawConfig>("listne = \"x\"").is_err(), "unknown keys are refused");
+    }
+
+    #[test]
+    fn capture_jobs_are_off_by_default_and_the_trainer_command_is_split_into_words() {
+        let config = ServeConfig::from_raw(RawConfig::default()).expect("defaults");
+        assert_eq!((config.jobs.trainer, config.jobs.concurrency, config.jobs.max_attempts), (None, 1, 2));
+        assert_eq!(config.jobs.limits.max_image_pixels, 40_000_000, "captures share the image pixel limit");
+        let raw = RawConfig::from_env(|key| match key {
+            "ASCORE_JOBS_TRAINER" => Some("python3  -m ascore_train.cli".to_owned()),
+            "ASCORE_JOBS_ENCODER" => Some("/weights/alike-n.pth".to_owned()),
+            _ => None,
+        })
+        .expect("env");
+        let jobs = ServeConfig::from_raw(raw).expect("valid").jobs;
+        assert_eq!(jobs.trainer, Some(vec!["python3".into(), "-m".into(), "ascore_train.cli".into()]));
+        assert_eq!(jobs.encoder.as_deref(), Some(Path::new("/weights/alike-n.pth")));
     }
 
     /// Regression (issue 18): `ASCORE_QUERY_TOKEN=` (set but empty) silently left queries open.

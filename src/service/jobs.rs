@@ -198,8 +198,13 @@ impl Service {
             loop {
                 let record = updates.borrow_and_update().clone();
                 let ended = record.state.is_final();
-                if sender.send(record).await.is_err() || ended || updates.changed().await.is_err() {
+                if sender.send(record).await.is_err() || ended {
                     return;
+                }
+                tokio::select! {
+                    changed = updates.changed() => if changed.is_err() { return },
+                    // A client gone away between two changes (a long training) frees its task at once.
+                    () = sender.closed() => return,
                 }
             }
         });
