@@ -64,13 +64,16 @@ fn rss_report(name: &str, value: f64) {
 }
 
 /// Resident memory may rise this far above the server's with one scene loaded (after the first query) while
-/// queries keep reloading: the allocator's fragmentation, which reaches its level (20-26 MiB over, measured on the
-/// demo, whose loaded model takes about 8.5 MiB) within the first 20 reloads and stays there. Without
+/// queries keep reloading: the allocator's fragmentation, which reaches its level (18-27 MiB over, measured on the
+/// demo, whose loaded model takes about 8.5 MiB) in one step and stays there. Without
 /// `malloc_trim` resident memory grew about 0.8 MiB per reload instead.
 const MARGIN_MIB: f64 = 32.0;
-/// The last 100 queries may not raise the peak more than this above the peak of the first 100: no memory is
-/// kept per reload.
-const PLATEAU_MIB: f64 = 8.0;
+/// The median rise of resident memory per round (two reloads) over the last 100 queries may not exceed this: no
+/// memory is kept per reload. A median, because the allocator's level is reached in one step (a new malloc arena,
+/// 15-24 MiB at once) whose round varies from run to run (measured at rounds 10, 50 and 70 of 100): a peak-based
+/// plateau check failed whenever the step came after round 50, while a leak raises every round (1.6 MiB per
+/// round without `malloc_trim`).
+const MAX_MEDIAN_RISE_PER_ROUND_MIB: f64 = 0.4;
 
 #[test]
 fn with_room_for_one_scene_alternating_queries_all_succeed_and_memory_stays_bounded() {
@@ -84,7 +87,8 @@ fn with_room_for_one_scene_alternating_queries_all_succeed_and_memory_stays_boun
     assert_eq!(states(&client, &server), [loaded(SCENES[0]), on_store(SCENES[1])]);
     let frames = [60, 260, 460, 660, 860];
     let rounds: u64 = 100; // 200 queries, each after the first a reload
-    let (mut warm, mut peak, mut settled) = (0.0, 0.0_f64, 0.0_f64);
+    let (mut warm, mut peak) = (0.0, 0.0_f64);
+    let mut rss_by_round = Vec::new();
     for round in 0..rounds {
         for (k, id) in SCENES.iter().enumerate() {
             let answer = localize(&client, &server, id, frames[(round as usize + k) % frames.len()]);
@@ -103,15 +107,17 @@ fn with_room_for_one_scene_alternating_queries_all_succeed_and_memory_stays_boun
         if round == 0 {
             warm = rss;
         }
-        if round == 50 {
-            settled = peak;
-        }
+        rss_by_round.push(rss);
         peak = peak.max(rss);
     }
     let after = server.rss_mib();
     rss_report("rss_after_first_2_loads", warm);
     rss_report("rss_peak_over_200_queries", peak);
-    rss_report("rss_peak_over_the_first_100_queries", settled);
+    let mut rises: Vec<f64> =
+        rss_by_round[rss_by_round.len() / 2..].windows(2).map(|pair| pair[1] - pair[0]).collect();
+    rises.sort_by(f64::total_cmp);
+    let median_rise = rises[rises.len() / 2];
+    rss_report("rss_median_rise_per_round_over_the_last_100_queries", median_rise);
     rss_report("rss_after_200_queries", after);
     // Every query after the first loaded its scene and evicted the other.
     let loads = 2 * rounds - 1;
@@ -123,7 +129,10 @@ fn with_room_for_one_scene_alternating_queries_all_succeed_and_memory_stays_boun
     assert_eq!(metric::<u64>(&client, &server, "ascore_scenes_loaded "), 1);
     assert_eq!(metric::<u64>(&client, &server, "ascore_scenes_registered "), 2);
     assert!(peak - warm < MARGIN_MIB, "RSS rose from {warm:.1} to {peak:.1} MiB over 200 queries");
-    assert!(peak - settled < PLATEAU_MIB, "RSS kept rising: {settled:.1} MiB by query 100, {peak:.1} by 200");
+    assert!(
+        median_rise < MAX_MEDIAN_RISE_PER_ROUND_MIB,
+        "RSS kept rising over the last 100 queries: {median_rise:.2} MiB per round (median)"
+    );
 }
 
 #[test]
