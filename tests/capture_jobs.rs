@@ -198,21 +198,6 @@ fn pose_of(index: usize) -> nalgebra::Matrix4<f64> {
     nalgebra::Matrix4::from_row_slice(&values)
 }
 
-/// (cm, deg) of a localize answer against the frame's ground truth (camera centres; the angle of R_est R_gt^T).
-fn pose_error(answer: &Value, index: usize) -> (f64, f64) {
-    let truth = pose_of(index);
-    let q = support::json_f64s(&answer["world_from_camera"]["rotation_wxyz"], "rotation");
-    let t = support::json_f64s(&answer["world_from_camera"]["translation"], "translation");
-    let rotation =
-        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
-    let r_gt = nalgebra::Rotation3::from_matrix(&truth.fixed_view::<3, 3>(0, 0).into_owned());
-    let cos = (((rotation.to_rotation_matrix().into_inner() * r_gt.matrix().transpose()).trace() - 1.0)
-        / 2.0)
-        .clamp(-1.0, 1.0);
-    let t_gt = truth.fixed_view::<3, 1>(0, 3).into_owned();
-    ((nalgebra::Vector3::new(t[0], t[1], t[2]) - t_gt).norm() * 100.0, cos.acos().to_degrees())
-}
-
 fn localize(client: &Client, server: &ServerProcess, scene: &str, index: usize) -> Value {
     let response = client
         .post(server.url(&format!("/v1/scenes/{scene}/localize")))
@@ -302,7 +287,7 @@ fn a_capture_becomes_a_scene_that_localizes_frames_it_did_not_map() {
     for index in [17, 37, 57, 77, 97, 5, 45] {
         let answer = localize(&client, &server, "kitchen", index);
         if answer["localized"] == true {
-            let (cm, deg) = pose_error(&answer, index);
+            let (cm, deg) = support::pose_error(&answer, &pose_of(index));
             eprintln!("frame {index}: {cm:.1} cm, {deg:.2} deg");
             within += usize::from(cm < 10.0 && deg < 5.0);
         }
@@ -625,25 +610,6 @@ fn zip_with_symlink() -> Vec<u8> {
     writer.finish().expect("zip").into_inner()
 }
 
-/// The gRPC address a server logs ("serving gRPC address=...").
-fn grpc_address(server: &ServerProcess) -> String {
-    let started = Instant::now();
-    loop {
-        let log = server.log();
-        let found = log.lines().find(|line| line.contains("serving gRPC")).and_then(|line| {
-            let rest = line.split("address=").nth(1)?;
-            Some(
-                rest.chars().take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':').collect::<String>(),
-            )
-        });
-        if let Some(address) = found {
-            return address;
-        }
-        assert!(started.elapsed() < Duration::from_secs(20), "no gRPC address in the log: {log}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 fn authorized<T>(message: T) -> tonic::Request<T> {
     let mut request = tonic::Request::new(message);
     let value = format!("Bearer {ADMIN_TOKEN}").parse().expect("metadata");
@@ -656,7 +622,7 @@ fn a_capture_over_grpc_is_watched_to_done() {
     use ascore::grpc::proto::{self, jobs_client::JobsClient};
     let root = tempfile::tempdir().expect("temp");
     let JobServer { server, .. } = start(root.path(), &[("ASCORE_GRPC_LISTEN", "127.0.0.1:0")]);
-    let address = grpc_address(&server);
+    let address = server.grpc_address();
     let archive = kitchen_capture();
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
     let (states, last, ended_code) = runtime.block_on(async {

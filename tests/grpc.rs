@@ -585,19 +585,7 @@ fn serve_with_grpc_listen_answers_both_and_drains_on_sigterm() {
     std::fs::copy(manifest_dir().join("models/redkitchen.onnx"), scenes.path().join("redkitchen.onnx"))
         .expect("copy");
     let mut server = support::ServerProcess::start(scenes.path(), &[("ASCORE_GRPC_LISTEN", "127.0.0.1:0")]);
-    let grpc_address = |log: &str| {
-        let line = log.lines().find(|line| line.contains("serving gRPC"))?;
-        let rest = line.split("address=").nth(1)?;
-        Some(rest.chars().take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':').collect::<String>())
-    };
-    let started = std::time::Instant::now();
-    let grpc = loop {
-        if let Some(address) = grpc_address(&server.log()) {
-            break address;
-        }
-        assert!(started.elapsed() < Duration::from_secs(10), "no gRPC address in the log: {}", server.log());
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let grpc = server.grpc_address();
     runtime().block_on(async {
         let channel =
             Channel::from_shared(format!("http://{grpc}")).expect("uri").connect().await.expect("connect");

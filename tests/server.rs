@@ -12,14 +12,16 @@ use std::time::{Duration, Instant};
 
 use ascore::api::AppState;
 use ascore::config::{RawConfig, ServeConfig};
-use nalgebra::{Matrix3, Matrix4, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Matrix4, Vector3};
 use prost::Message;
 use reqwest::blocking::{Client, multipart};
 use serde_json::Value;
 
 mod support;
 
-use support::{ADMIN_TOKEN, ServerProcess, demo_model, json_f64s, kinect_form, manifest_dir};
+use support::{
+    ADMIN_TOKEN, ServerProcess, demo_model, json_f64s, kinect_form, manifest_dir, pose_error, pose_from_json,
+};
 
 const DEMO_SCENE: &str = "redkitchen";
 
@@ -124,24 +126,6 @@ fn localize(client: &Client, server: &Server, scene: &str, image: Vec<u8>) -> re
         .multipart(kinect_form(image))
         .send()
         .expect("POST")
-}
-
-fn pose_from_json(pose: &Value) -> (Matrix3<f64>, Vector3<f64>) {
-    let q = json_f64s(&pose["rotation_wxyz"], "rotation");
-    let t = json_f64s(&pose["translation"], "translation");
-    let rotation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
-    (rotation.to_rotation_matrix().into_inner(), Vector3::new(t[0], t[1], t[2]))
-}
-
-/// (translation error cm, rotation error deg) of an answer's world_from_camera against the truth, with the
-/// trainer's definitions (camera centres; angle of R_est R_gt^T on the nearest rotations).
-fn pose_error(answer: &Value, world_from_camera_gt: &Matrix4<f64>) -> (f64, f64) {
-    let (r_est, t_est) = pose_from_json(&answer["world_from_camera"]);
-    let r_gt = world_from_camera_gt.fixed_view::<3, 3>(0, 0).into_owned();
-    let r_gt = nalgebra::Rotation3::from_matrix(&r_gt).into_inner();
-    let t_gt = world_from_camera_gt.fixed_view::<3, 1>(0, 3).into_owned();
-    let cos = (((r_est * r_gt.transpose()).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
-    ((t_est - t_gt).norm() * 100.0, cos.acos().to_degrees())
 }
 
 fn upper_median(mut values: Vec<f64>) -> f64 {

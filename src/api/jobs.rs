@@ -98,24 +98,20 @@ pub async fn submit(
             return Err(Problem(error));
         }
     };
-    // Captures are uploads: they share the `max_concurrent_uploads` places, which bounds the disk that archives
-    // being received take to that many times `capture_max_bytes`. A capture waits for its place (a second app
-    // uploading at the same moment is queued, not refused) for at most `upload_timeout_ms`, then 503.
-    let waited =
-        tokio::time::timeout(service.config.transport.upload_timeout, service.upload_place_wait()).await;
-    let Ok(place) = waited else {
-        drain(request, service.config.max_image_bytes).await;
-        return Err(Problem(Error::Overloaded { retry_after_s: service.config.retry_after_s }));
+    // Refused before the body is read (no upload place came free), the body is drained as every refusal's.
+    let mut capture = match service.capture_file().await {
+        Ok(capture) => capture,
+        Err(error) => {
+            drain(request, service.config.max_image_bytes).await;
+            return Err(Problem(error));
+        }
     };
-    let mut capture = service.capture_file().await?;
     check_declared_length(&headers, usize::try_from(capture.limit_bytes()).unwrap_or(usize::MAX))?;
     let timeout = service.config.transport.upload_timeout;
     tokio::time::timeout(timeout, receive(request, &mut capture))
         .await
         .map_err(|_| Error::BodyTimeout { timeout_ms: timeout.as_millis() as u64 })??;
-    let record = service.submit_capture(scene, params, capture).await;
-    drop(place);
-    let record = record?;
+    let record = service.submit_capture(scene, params, capture).await?;
     let mut response = (StatusCode::ACCEPTED, Json(&record)).into_response();
     if let Ok(location) = HeaderValue::from_str(&format!("/v1/jobs/{}", record.id)) {
         response.headers_mut().insert(header::LOCATION, location);

@@ -77,7 +77,7 @@ type JobStream = Pin<Box<dyn Stream<Item = Result<proto::Job, Status>> + Send>>;
 #[tonic::async_trait]
 impl jobs_server::Jobs for Jobs {
     /// The token, the scene id and the parameters are checked on the first message, before any further chunk is
-    /// read; the capture then waits for an upload place as HTTP's does.
+    /// read; the capture then waits for an upload place as HTTP's does (`Service::capture_file`).
     async fn submit_capture(
         &self,
         request: Request<Streaming<proto::CaptureChunk>>,
@@ -98,20 +98,11 @@ impl jobs_server::Jobs for Jobs {
             .service
             .authorize_capture(token.as_deref(), &first.scene, asked)
             .map_err(|e| self.refuse(e))?;
-        let waited = tokio::time::timeout(
-            self.service.config.transport.upload_timeout,
-            self.service.upload_place_wait(),
-        )
-        .await;
-        let place = waited.map_err(|_| {
-            self.refuse(Error::Overloaded { retry_after_s: self.service.config.retry_after_s })
-        })?;
         let mut capture = self.service.capture_file().await.map_err(|e| self.refuse(e))?;
         capture.write(&first.data).await.map_err(|e| self.refuse(e))?;
         receive(&self.service, &mut capture, &mut chunks).await.map_err(|e| self.refuse(e))?;
-        let record = self.service.submit_capture(scene, params, capture).await;
-        drop(place);
-        Ok(Response::new(job(&record.map_err(|e| self.refuse(e))?)))
+        let record = self.service.submit_capture(scene, params, capture).await.map_err(|e| self.refuse(e))?;
+        Ok(Response::new(job(&record)))
     }
 
     async fn list(

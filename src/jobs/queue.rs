@@ -259,11 +259,18 @@ impl Jobs {
         Ok(record)
     }
 
-    /// Ends a job in a final state.
-    pub fn finish(&self, id: &JobId, state: JobState, error: Option<JobError>) -> Result<JobRecord, Error> {
+    /// Ends a job in a final state, with the SHA-256 of the file it registered (`done`) or why it failed.
+    pub fn finish(
+        &self,
+        id: &JobId,
+        state: JobState,
+        sha256: Option<String>,
+        error: Option<JobError>,
+    ) -> Result<JobRecord, Error> {
         self.update(id, |record| {
             record.state = state;
             record.finished_at = Some(now_rfc3339());
+            record.sha256 = sha256;
             record.error = error;
         })
     }
@@ -324,7 +331,7 @@ impl Jobs {
         match state {
             JobState::Queued => {
                 lock(&self.queue).retain(|queued| queued != id);
-                self.finish(id, JobState::Cancelled, None)
+                self.finish(id, JobState::Cancelled, None, None)
             }
             JobState::Running | JobState::Validating => {
                 cancel.store(true, Ordering::SeqCst);

@@ -152,13 +152,26 @@ fn tail(text: &str, lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n")
 }
 
-/// Sends `signal` to the process group `group` (the trainer and what it started).
+/// How a process group is asked to stop.
+#[derive(Debug, Clone, Copy)]
+enum Stop {
+    /// SIGTERM: the trainer may clean up.
+    Ask,
+    /// SIGKILL.
+    Force,
+}
+
+/// Signals the process group `group` (the trainer and what it started).
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn signal_group(group: u32, signal: i32) {
+fn signal_group(group: u32, stop: Stop) {
     let Ok(group) = i32::try_from(group) else { return };
     if group <= 1 {
         return; // never "every process" (-1) or the caller's own group (0)
     }
+    let signal = match stop {
+        Stop::Ask => libc::SIGTERM,
+        Stop::Force => libc::SIGKILL,
+    };
     #[allow(unsafe_code)]
     // SAFETY: kill(2) takes two integers and touches no memory of this process; a group that no longer exists
     // gives ESRCH, which is ignored.
@@ -169,20 +182,11 @@ fn signal_group(group: u32, signal: i32) {
 
 /// Elsewhere only the direct child is stopped (`Child::kill`).
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn signal_group(_group: u32, _signal: i32) {}
-
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-const SIGTERM: i32 = libc::SIGTERM;
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-const SIGKILL: i32 = libc::SIGKILL;
-#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-const SIGTERM: i32 = 15;
-#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-const SIGKILL: i32 = 9;
+fn signal_group(_group: u32, _stop: Stop) {}
 
 /// SIGTERM to the group, up to [`TERM_GRACE`] for the child to exit, then SIGKILL; reaps the child.
 fn stop(child: &mut Child) {
-    signal_group(child.id(), SIGTERM);
+    signal_group(child.id(), Stop::Ask);
     let deadline = Instant::now() + TERM_GRACE;
     while Instant::now() < deadline {
         if let Ok(Some(_)) = child.try_wait() {
@@ -190,7 +194,7 @@ fn stop(child: &mut Child) {
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    signal_group(child.id(), SIGKILL);
+    signal_group(child.id(), Stop::Force);
     let _ = child.kill();
     let _ = child.wait();
 }
@@ -326,7 +330,7 @@ impl JobRunner for LocalTrainer {
             fs::read_link(format!("/proc/{pid}/cwd")).is_ok_and(|cwd| Some(cwd) == work.canonicalize().ok());
         if ours {
             tracing::warn!(pid, work = %work.display(), "stopping a mapping run left by the previous server process");
-            signal_group(pid, SIGKILL);
+            signal_group(pid, Stop::Force);
         }
         let _ = fs::remove_file(work.join(PID_FILE));
     }

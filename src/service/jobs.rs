@@ -32,9 +32,11 @@ pub struct CaptureRequest {
 }
 
 /// A capture archive being received: [`CaptureFile::write`] each piece, then [`Service::submit_capture`]; dropped
-/// before that (a refusal, a timeout, a client gone), the file is removed.
+/// before that (a refusal, a timeout, a client gone), the file is removed. It holds one of the
+/// `max_concurrent_uploads` places until the capture is accepted or refused.
 #[derive(Debug)]
 pub struct CaptureFile {
+    _place: super::UploadPlace,
     path: PathBuf,
     file: Option<tokio::fs::File>,
     received: u64,
@@ -133,16 +135,19 @@ impl Service {
     }
 
     /// A file in the jobs folder for a capture's archive as it arrives (HTTP's body, gRPC's chunks), bounded by
-    /// `capture_max_bytes`; removed unless it is handed to [`Service::submit_capture`].
+    /// `capture_max_bytes`; removed unless it is handed to [`Service::submit_capture`]. Captures share the
+    /// `max_concurrent_uploads` places with scene uploads, which bounds the disk that archives being received take
+    /// to that many times `capture_max_bytes`; one waits for its place (a second app uploading at the same moment
+    /// is queued, not refused) for at most `upload_timeout_ms`, then `overloaded`.
     pub async fn capture_file(&self) -> Result<CaptureFile, Error> {
-        let path = self.jobs_table()?.incoming_path();
+        let jobs = self.jobs_table()?;
+        let place = tokio::time::timeout(self.config.transport.upload_timeout, self.upload_place_wait())
+            .await
+            .map_err(|_| Error::Overloaded { retry_after_s: self.config.retry_after_s })?;
+        let path = jobs.incoming_path();
         let file = tokio::fs::File::create(&path).await.map_err(|e| Error::io(&path, e))?;
-        Ok(CaptureFile {
-            path,
-            file: Some(file),
-            received: 0,
-            limit_bytes: self.config.jobs.limits.max_archive_bytes,
-        })
+        let limit_bytes = self.config.jobs.limits.max_archive_bytes;
+        Ok(CaptureFile { _place: place, path, file: Some(file), received: 0, limit_bytes })
     }
 
     /// Accepts the capture received in `archive` (removed whatever happens): extraction, the trainer's check,
@@ -254,16 +259,13 @@ impl Service {
             // Stopped by the shutdown: the record already says `queued` for the next start.
             return;
         }
-        let (state, error) = match outcome {
-            Ok(sha256) => {
-                let _ = jobs.update(&job.id, |record| record.sha256 = Some(sha256));
-                (JobState::Done, None)
-            }
-            Err(None) => (JobState::Cancelled, None),
-            Err(Some(error)) => (JobState::Failed, Some(error)),
+        let (state, sha256, error) = match outcome {
+            Ok(sha256) => (JobState::Done, Some(sha256), None),
+            Err(None) => (JobState::Cancelled, None, None),
+            Err(Some(error)) => (JobState::Failed, None, Some(error)),
         };
         let label = state.label();
-        match jobs.finish(&job.id, state, error.clone()) {
+        match jobs.finish(&job.id, state, sha256, error.clone()) {
             Ok(_) => {}
             Err(e) => tracing::error!(job = %job.id, %e, "job's end not recorded"),
         }

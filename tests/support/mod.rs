@@ -36,6 +36,26 @@ pub fn json_f64s(value: &serde_json::Value, what: &str) -> Vec<f64> {
     values.iter().map(|v| v.as_f64().unwrap_or_else(|| panic!("{what}: not a number: {v}"))).collect()
 }
 
+/// An answer's pose (`rotation_wxyz`, `translation`) as a rotation matrix and a translation.
+pub fn pose_from_json(pose: &serde_json::Value) -> (nalgebra::Matrix3<f64>, nalgebra::Vector3<f64>) {
+    let q = json_f64s(&pose["rotation_wxyz"], "rotation");
+    let t = json_f64s(&pose["translation"], "translation");
+    let rotation =
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+    (rotation.to_rotation_matrix().into_inner(), nalgebra::Vector3::new(t[0], t[1], t[2]))
+}
+
+/// (translation error cm, rotation error deg) of an answer's world_from_camera against the truth, with the
+/// trainer's definitions (camera centres; angle of R_est R_gt^T on the nearest rotations).
+pub fn pose_error(answer: &serde_json::Value, world_from_camera_gt: &nalgebra::Matrix4<f64>) -> (f64, f64) {
+    let (r_est, t_est) = pose_from_json(&answer["world_from_camera"]);
+    let r_gt = world_from_camera_gt.fixed_view::<3, 3>(0, 0).into_owned();
+    let r_gt = nalgebra::Rotation3::from_matrix(&r_gt).into_inner();
+    let t_gt = world_from_camera_gt.fixed_view::<3, 1>(0, 3).into_owned();
+    let cos = (((r_est * r_gt.transpose()).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+    ((t_est - t_gt).norm() * 100.0, cos.acos().to_degrees())
+}
+
 /// A localize form for a 7-Scenes colour frame: the JPEG and the Kinect colour intrinsics (f = 525, centre
 /// 320, 240).
 pub fn kinect_form(jpeg: Vec<u8>) -> reqwest::blocking::multipart::Form {
@@ -112,6 +132,27 @@ impl ServerProcess {
         let address = receiver.recv_timeout(Duration::from_secs(60)).expect("server printed its address");
         let address = address.trim_end_matches(|c: char| !c.is_ascii_digit()).parse().expect("address");
         Self { child, address, log }
+    }
+
+    /// The gRPC address it logged ("serving gRPC address=..."; with `ASCORE_GRPC_LISTEN`), waited for.
+    pub fn grpc_address(&self) -> String {
+        let started = Instant::now();
+        loop {
+            let log = self.log();
+            let found = log.lines().find(|line| line.contains("serving gRPC")).and_then(|line| {
+                let rest = line.split("address=").nth(1)?;
+                Some(
+                    rest.chars()
+                        .take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':')
+                        .collect::<String>(),
+                )
+            });
+            if let Some(address) = found {
+                return address;
+            }
+            assert!(started.elapsed() < Duration::from_secs(20), "no gRPC address in the log: {log}");
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 
     /// `http://ADDRESS{path}`.

@@ -3,7 +3,9 @@ eval` prints (a log keeps no carriage returns; issue 20)."""
 
 from __future__ import annotations
 
+import json
 import sys
+import time
 from collections.abc import Iterable, Iterator
 from typing import TypeVar
 
@@ -31,13 +33,11 @@ def _lines(items: list[T], desc: str, unit: str) -> Iterator[T]:
 
 class ProgressLog:
     """`map --progress-jsonl`: one JSON object per line, appended and flushed at each step, so that a process
-    following the file (the server's capture jobs, issue 17) reads whole lines only. Fields: `stage` ("encode",
-    "train", "evaluate", "export"), `done` and `total` (frames, or seconds or steps of training), `t_s` (seconds
+    following the file (the server's capture jobs, issue 17) reads whole lines only. Fields: `stage` ("encode" or
+    "train"), `done` and `total` (frames, or seconds or steps of training), `t_s` (seconds
     since the start) and, while training, `iteration`, `loss_m` and `eta_s`. No path: every call does nothing."""
 
     def __init__(self, path: str | None):
-        import time
-
         self._clock = time.perf_counter
         self._started = self._clock()
         self._file = open(path, "a", encoding="utf-8") if path else None  # noqa: SIM115 (open for the run's life)
@@ -45,8 +45,6 @@ class ProgressLog:
     def write(self, stage: str, done: float, total: float, **extra) -> None:
         if self._file is None:
             return
-        import json
-
         record = {"stage": stage, "done": done, "total": total, "t_s": round(self._clock() - self._started, 2)}
         self._file.write(json.dumps(record | extra) + "\n")
         self._file.flush()
